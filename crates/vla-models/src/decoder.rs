@@ -1,0 +1,1 @@
+//! Generic decoder (placeholder, being written).

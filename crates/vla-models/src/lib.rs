@@ -1,0 +1,11 @@
+//! Candle modules and policies for vision-language-action (VLA) models.
+//!
+//! Every decoder layer carries the UaOR adapter (see the `uaor` crate); the policies in
+//! [`policies`] compose the shared modules: [`decoder`], [`vision`], heads and [`checkpoint`].
+
+pub mod checkpoint;
+pub mod decoder;
+pub mod error;
+pub mod vision;
+
+pub use error::{Error, Result};

@@ -1,0 +1,1 @@
+//! Vision encoders (placeholder, being written).
