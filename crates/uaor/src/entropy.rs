@@ -1,0 +1,115 @@
+//! Action Entropy (spec §2): normalized entropy of the top-K logits, per position, averaged
+//! over the action positions of one sample.
+
+use candle_core::{DType, Tensor};
+
+use crate::Result;
+
+/// Normalized top-`k` entropy of one logit row, in `[0, 1]`.
+///
+/// `K = min(k, len)`; the entropy of `softmax(top-K)` is divided by `ln K`. NaN logits count
+/// as `-inf` (they carry no probability), `0 · ln 0` contributes 0, several `+inf` logits
+/// share the mass equally. A row with no finite-or-`+inf` logit, or `K = 1`, has nothing to
+/// be uncertain about and gives 0, so the result is never NaN.
+pub fn normalized_topk_entropy(logits: &[f32], k: usize) -> f32 {
+    let k = k.min(logits.len());
+    if k <= 1 {
+        return 0.0;
+    }
+    let mut top: Vec<f32> =
+        logits.iter().map(|&v| if v.is_nan() { f32::NEG_INFINITY } else { v }).collect();
+    if k < top.len() {
+        top.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+        top.truncate(k);
+    }
+    entropy_of(&top) / (k as f64).ln() as f32
+}
+
+/// Unnormalized entropy (nats) of `softmax(values)`, computed in f64.
+fn entropy_of(values: &[f32]) -> f32 {
+    let max = values.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if max == f32::NEG_INFINITY {
+        return 0.0;
+    }
+    if max == f32::INFINITY {
+        let n = values.iter().filter(|v| **v == f32::INFINITY).count();
+        return (n as f64).ln() as f32;
+    }
+    let m = max as f64;
+    let exps: Vec<f64> = values.iter().map(|&v| (v as f64 - m).exp()).collect();
+    let sum: f64 = exps.iter().sum();
+    let h: f64 = exps
+        .iter()
+        .map(|&e| e / sum)
+        .filter(|&p| p > 0.0)
+        .map(|p| -p * p.ln())
+        .sum();
+    h.clamp(0.0, f64::MAX) as f32
+}
+
+/// Mean Action Entropy of one sample from its action-position logits `[N_a, V]`.
+pub fn action_entropy(logits: &Tensor, top_k: usize) -> Result<f32> {
+    let rows = logits.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+    if rows.is_empty() {
+        return Ok(0.0);
+    }
+    let sum: f32 = rows.iter().map(|r| normalized_topk_entropy(r, top_k)).sum();
+    Ok((sum / rows.len() as f32).clamp(0.0, 1.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn uniform_logits_give_one() {
+        let h = normalized_topk_entropy(&vec![0.3; 1000], 256);
+        assert!((h - 1.0).abs() < 1e-6, "{h}");
+    }
+
+    #[test]
+    fn one_hot_gives_zero() {
+        let mut v = vec![-1e4f32; 500];
+        v[7] = 10.0;
+        assert!(normalized_topk_entropy(&v, 256).abs() < 1e-6);
+    }
+
+    #[test]
+    fn two_equal_peaks_give_ln2_over_lnk() {
+        // Hand-computed: p = (1/2, 1/2, ~0, ...) over K = 4 → ln 2 / ln 4 = 0.5.
+        let v = [50.0f32, 50.0, -50.0, -50.0, -60.0];
+        let h = normalized_topk_entropy(&v, 4);
+        assert!((h - 0.5).abs() < 1e-6, "{h}");
+    }
+
+    #[test]
+    fn neg_inf_and_nan_logits_are_ignored_not_nan() {
+        let v = [1.0f32, 1.0, f32::NEG_INFINITY, f32::NAN];
+        // K = 4: two live logits share the mass: ln 2 / ln 4.
+        let h = normalized_topk_entropy(&v, 256);
+        assert!((h - 0.5).abs() < 1e-6, "{h}");
+        assert_eq!(normalized_topk_entropy(&[f32::NEG_INFINITY; 8], 256), 0.0);
+        let inf = normalized_topk_entropy(&[f32::INFINITY, f32::INFINITY, 0.0, 0.0], 4);
+        assert!((inf - 0.5).abs() < 1e-6, "{inf}");
+    }
+
+    #[test]
+    fn top_k_uses_min_k_vocab_and_only_the_largest() {
+        // Vocab 3 < K: normalized by ln 3, uniform → 1.
+        assert!((normalized_topk_entropy(&[2.0, 2.0, 2.0], 256) - 1.0).abs() < 1e-6);
+        // K = 2 keeps the two largest (equal) → 1, whatever the tail holds.
+        assert!((normalized_topk_entropy(&[5.0, 0.0, 5.0, 1.0], 2) - 1.0).abs() < 1e-6);
+        assert_eq!(normalized_topk_entropy(&[1.0, 2.0], 1), 0.0);
+    }
+
+    #[test]
+    fn action_entropy_averages_rows() -> Result<()> {
+        let mut rows = vec![0.0f32; 2 * 8];
+        rows[8] = 1e4; // second row one-hot, first uniform
+        let t = Tensor::from_vec(rows, (2, 8), &Device::Cpu)?;
+        let h = action_entropy(&t, 256)?;
+        assert!((h - 0.5).abs() < 1e-6, "{h}");
+        Ok(())
+    }
+}
