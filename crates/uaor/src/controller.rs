@@ -165,6 +165,11 @@ impl Controller {
         self.samples.get(b).is_some_and(|s| s.wants_entropy(layer, self.num_layers))
     }
 
+    /// The top-K of sample `b`'s entropy (the spec's 256 when it only asked for a trace).
+    pub fn top_k(&self, b: usize) -> usize {
+        self.samples.get(b).and_then(|s| s.params.as_ref()).map_or(256, |p| p.top_k)
+    }
+
     pub fn any_wants_entropy(&self, layer: usize) -> bool {
         (0..self.samples.len()).any(|b| self.wants_entropy(layer, b))
     }

@@ -32,19 +32,23 @@ fn mean_abs(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(DType::F32)?.abs()?.mean_all()?.to_scalar::<f32>()? as f64)
 }
 
-/// `(1 - alpha) f + alpha c g` for one sample, with `g` retrieved for `x` and `c` matching
-/// the mean magnitudes over the sample's first `real_len` (non-padding) positions.
+/// `(1 - alpha) f + alpha c g` for one sample `[S, d]`, with `g` retrieved for `x` and `c`
+/// matching the mean magnitudes over the sample's real rows: `real` holds their indices
+/// (u32), `None` when every row is real. Padding must not change a request's answer.
 pub fn reinject(
     x: &Tensor,
     f: &Tensor,
     memory: &Tensor,
-    real_len: usize,
+    real: Option<&Tensor>,
     params: &Params,
 ) -> Result<Tensor> {
     let g = retrieve(x, memory, params)?;
     let scale = if params.rescale {
-        let real = real_len.clamp(1, f.dim(0)?);
-        mean_abs(&f.narrow(0, 0, real)?)? / (mean_abs(&g.narrow(0, 0, real)?)? + RESCALE_EPS)
+        let rows = |t: &Tensor| match real {
+            Some(idx) => t.index_select(idx, 0),
+            None => Ok(t.clone()),
+        };
+        mean_abs(&rows(f)?)? / (mean_abs(&rows(&g)?)? + RESCALE_EPS)
     } else {
         1.0
     };
@@ -92,7 +96,7 @@ mod tests {
         let f = t(&[0.1, -0.2, 0.3, 0.4], 2);
         let o = t(&[1.0, 0.0, 0.0, 1.0, 2.0, 2.0], 3);
         let p = Params { alpha: 0.0, ..Params::default() };
-        assert_eq!(reinject(&x, &f, &o, 2, &p)?.to_vec2::<f32>()?, f.to_vec2::<f32>()?);
+        assert_eq!(reinject(&x, &f, &o, None, &p)?.to_vec2::<f32>()?, f.to_vec2::<f32>()?);
         Ok(())
     }
 
@@ -103,16 +107,16 @@ mod tests {
         let o = t(&[1.0, 2.0, 3.0, 4.0], 2);
         let f = t(&[2.0, -4.0], 1);
         let raw = Params { alpha: 1.0, rescale: false, ..Params::default() };
-        assert_eq!(reinject(&x, &f, &o, 1, &raw)?.to_vec2::<f32>()?, vec![vec![10.0, 14.0]]);
+        assert_eq!(reinject(&x, &f, &o, None, &raw)?.to_vec2::<f32>()?, vec![vec![10.0, 14.0]]);
         // c = mean|f| / mean|g| = 3 / 12; alpha 0.5: 0.5 f + 0.5 * 0.25 g.
         let p = Params { alpha: 0.5, ..Params::default() };
-        let out = reinject(&x, &f, &o, 1, &p)?.to_vec2::<f32>()?;
+        let out = reinject(&x, &f, &o, None, &p)?.to_vec2::<f32>()?;
         let c = 3.0 / (12.0 + 1e-6);
         let want = [0.5 * 2.0 + 0.5 * c * 10.0, 0.5 * -4.0 + 0.5 * c * 14.0];
         assert!((out[0][0] - want[0] as f32).abs() < 1e-6 && (out[0][1] - want[1] as f32).abs() < 1e-6);
         // After rescaling with alpha 1, the output's mean magnitude is f's.
         let full = Params { alpha: 1.0, ..Params::default() };
-        let out = reinject(&x, &f, &o, 1, &full)?;
+        let out = reinject(&x, &f, &o, None, &full)?;
         assert!((mean_abs(&out)? - 3.0).abs() < 1e-5);
         Ok(())
     }
@@ -123,8 +127,9 @@ mod tests {
         let f = t(&[2.0, -4.0, 1e6, 1e6], 2);
         let o = t(&[1.0, 2.0, 3.0, 4.0], 2);
         let p = Params { alpha: 1.0, ..Params::default() };
-        let real = reinject(&x.narrow(0, 0, 1)?, &f.narrow(0, 0, 1)?, &o, 1, &p)?;
-        let padded = reinject(&x, &f, &o, 1, &p)?.narrow(0, 0, 1)?;
+        let real = reinject(&x.narrow(0, 0, 1)?, &f.narrow(0, 0, 1)?, &o, None, &p)?;
+        let first = Tensor::new(&[0u32], &Device::Cpu)?;
+        let padded = reinject(&x, &f, &o, Some(&first), &p)?.narrow(0, 0, 1)?;
         assert_eq!(real.to_vec2::<f32>()?, padded.to_vec2::<f32>()?);
         Ok(())
     }

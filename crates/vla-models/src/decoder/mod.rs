@@ -1,0 +1,316 @@
+//! One generic decoder for Llama-2, Qwen2 and Gemma (chosen by `config.json`), over input
+//! embeddings, with every mask kind, a KV cache, and the UaOR adapter on every layer.
+//!
+//! After each layer the adapter projects only the action rows through the final norm and
+//! LM head (the logit lens), hands their Action Entropy to the [`uaor::Controller`], and
+//! blends observation memory into the sub-layer the controller marks. With UaOR idle the
+//! loop is the plain forward: no projection, no copy.
+
+mod config;
+mod layers;
+mod mask;
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Embedding, Linear, VarBuilder};
+use uaor::{Controller, Site};
+
+pub use config::{Activation, Arch, DecoderConfig};
+pub use layers::{Attention, DecoderLayer, Mlp, RmsNorm, Rotary};
+pub use mask::{AttentionMask, KvCache, MaskKind};
+
+use crate::{Error, Result};
+
+/// Where the LM head's weights come from.
+pub enum LmHead<'a> {
+    /// Shares `embed_tokens.weight` (Qwen2-0.5B, Gemma).
+    Tied,
+    /// Its own `weight` under this builder (e.g. `language_model.lm_head`).
+    Separate(VarBuilder<'a>),
+    /// No head (e.g. π0's action expert); UaOR cannot measure entropy on such a decoder.
+    Absent,
+}
+
+/// What the UaOR adapter needs of one sample.
+#[derive(Clone, Debug)]
+pub struct UaorSample {
+    /// Observation memory `O` `[N_o, d]` in the decoder's dtype; `None` = nothing to inject.
+    pub memory: Option<Tensor>,
+    /// Positions (within this forward's input) whose logits give the Action Entropy.
+    pub action_positions: Vec<usize>,
+}
+
+/// The per-forward UaOR state handed to the decoder.
+pub struct Uaor<'a> {
+    pub controller: &'a mut Controller,
+    pub samples: &'a [UaorSample],
+}
+
+/// One forward's inputs. Build with [`DecoderInput::new`] and the `with_*` methods.
+pub struct DecoderInput<'a> {
+    pub embeds: &'a Tensor,
+    pub mask: &'a AttentionMask,
+    /// Per-sample position ids; default `past .. past + S`.
+    pub positions: Option<Vec<Vec<u32>>>,
+    pub cache: Option<&'a mut KvCache>,
+    pub uaor: Option<Uaor<'a>>,
+    /// Keep every layer's output (the residual stream, before the final norm).
+    pub collect_layers: bool,
+}
+
+impl<'a> DecoderInput<'a> {
+    pub fn new(embeds: &'a Tensor, mask: &'a AttentionMask) -> Self {
+        Self { embeds, mask, positions: None, cache: None, uaor: None, collect_layers: false }
+    }
+    pub fn with_positions(mut self, positions: Vec<Vec<u32>>) -> Self {
+        self.positions = Some(positions);
+        self
+    }
+    pub fn with_cache(mut self, cache: &'a mut KvCache) -> Self {
+        self.cache = Some(cache);
+        self
+    }
+    pub fn with_uaor(mut self, uaor: Uaor<'a>) -> Self {
+        self.uaor = Some(uaor);
+        self
+    }
+    pub fn collecting_layers(mut self) -> Self {
+        self.collect_layers = true;
+        self
+    }
+}
+
+pub struct DecoderOutput {
+    /// Last layer's output after the final norm, `[B, S, d]`.
+    pub hidden: Tensor,
+    /// Each layer's output before the final norm (only when collected).
+    pub layers: Vec<Tensor>,
+}
+
+/// Everything one layer's forward needs besides its input.
+struct LayerCtx {
+    rope: (Tensor, Tensor),
+    mask: Option<Tensor>,
+    /// Per sample: indices of real rows (None = all real), for UaOR's magnitude match.
+    real_rows: Vec<Option<Tensor>>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Decoder {
+    cfg: DecoderConfig,
+    embed_tokens: Option<Embedding>,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Option<Linear>,
+    rotary: Rotary,
+    dtype: DType,
+    device: Device,
+}
+
+impl Decoder {
+    /// Loads from `vb` at the model root (`embed_tokens`, `layers.N`, `norm`).
+    pub fn new(cfg: &DecoderConfig, vb: VarBuilder, lm_head: LmHead) -> Result<Self> {
+        cfg.validate()?;
+        let (d, v) = (cfg.hidden_size, cfg.vocab_size);
+        let needs_embed = matches!(lm_head, LmHead::Tied) || vb.contains_tensor("embed_tokens.weight");
+        let embed_tokens = if needs_embed {
+            Some(Embedding::new(vb.pp("embed_tokens").get((v, d), "weight")?, d))
+        } else {
+            None
+        };
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}"))))
+            .collect::<Result<Vec<_>>>()?;
+        let norm = RmsNorm::new(d, cfg.rms_norm_eps, cfg.arch()?, vb.pp("norm"))?;
+        let lm_head = match lm_head {
+            LmHead::Tied => embed_tokens.as_ref().map(|e| Linear::new(e.embeddings().clone(), None)),
+            LmHead::Separate(h) => Some(Linear::new(h.get((v, d), "weight")?, None)),
+            LmHead::Absent => None,
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            embed_tokens,
+            layers,
+            norm,
+            lm_head,
+            rotary: Rotary::new(cfg.head_dim(), cfg.rope_theta()),
+            dtype: vb.dtype(),
+            device: vb.device().clone(),
+        })
+    }
+
+    /// Loads an HF `*ForCausalLM` layout: `model.*` plus `lm_head.weight` unless tied.
+    pub fn load_causal_lm(cfg: &DecoderConfig, vb: VarBuilder) -> Result<Self> {
+        let head = if cfg.tied_embeddings()? { LmHead::Tied } else { LmHead::Separate(vb.pp("lm_head")) };
+        Self::new(cfg, vb.pp("model"), head)
+    }
+
+    pub fn config(&self) -> &DecoderConfig {
+        &self.cfg
+    }
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Token embeddings as the layers take them (Gemma: times √d, rounded to the dtype).
+    pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
+        let embed = self.embed_tokens.as_ref().ok_or_else(|| {
+            Error::Config("this decoder has no embed_tokens".into())
+        })?;
+        let x = embed.forward(ids)?;
+        match self.cfg.arch()? {
+            Arch::Gemma => {
+                let scale = Tensor::new((self.cfg.hidden_size as f32).sqrt(), &self.device)?.to_dtype(self.dtype)?;
+                Ok(x.broadcast_mul(&scale)?)
+            }
+            _ => Ok(x),
+        }
+    }
+
+    pub fn final_norm(&self, x: &Tensor) -> Result<Tensor> {
+        self.norm.forward(x)
+    }
+
+    /// Logits of already-normed hidden states.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        let head = self.lm_head.as_ref().ok_or_else(|| Error::Config("this decoder has no lm_head".into()))?;
+        Ok(head.forward(hidden)?)
+    }
+
+    pub fn forward(&self, mut input: DecoderInput) -> Result<DecoderOutput> {
+        let (b, s, _) = input.embeds.dims3()?;
+        let past = input.cache.as_ref().map_or(0, |c| c.seq_len());
+        let positions = match input.positions.take() {
+            Some(p) => p,
+            None => vec![(past as u32..(past + s) as u32).collect(); b],
+        };
+        let active = input.uaor.as_ref().is_some_and(|u| !u.controller.is_idle());
+        let real_rows = if active {
+            (0..b).map(|i| input.mask.real_rows(i, past, s, &self.device)).collect::<Result<_>>()?
+        } else {
+            Vec::new()
+        };
+        let ctx = LayerCtx {
+            rope: self.rotary.tables(&positions, self.dtype, &self.device)?,
+            mask: input.mask.to_tensor(b, past, s, &self.device)?,
+            real_rows,
+        };
+        let mut uaor = if active { input.uaor.take() } else { None };
+        let mut x = input.embeds.clone();
+        let mut collected = Vec::new();
+        for l in 0..self.layers.len() {
+            let past_kv = input.cache.as_ref().and_then(|c| c.get(l)).cloned();
+            let (out, kv) = self.layer_step(l, &x, past_kv.as_ref(), &ctx, uaor.as_mut())?;
+            if let Some(cache) = input.cache.as_mut() {
+                cache.set(l, kv)?;
+            }
+            if input.collect_layers {
+                collected.push(out.clone());
+            }
+            x = out;
+        }
+        Ok(DecoderOutput { hidden: self.norm.forward(&x)?, layers: collected })
+    }
+
+    /// Layer `l` with its UaOR consultation: measure, decide, and recompute the layer when
+    /// a `current_*` decision marks it.
+    fn layer_step(
+        &self,
+        l: usize,
+        x: &Tensor,
+        past: Option<&(Tensor, Tensor)>,
+        ctx: &LayerCtx,
+        mut uaor: Option<&mut Uaor>,
+    ) -> Result<(Tensor, (Tensor, Tensor))> {
+        let (mut out, kv) = self.layer_forward(l, x, past, ctx, uaor.as_deref())?;
+        if let Some(u) = uaor.as_deref_mut() {
+            if u.controller.any_wants_entropy(l) {
+                let entropies = self.lens_entropies(l, &out, u)?;
+                if u.controller.observe(l, &entropies).into_iter().any(|r| r) {
+                    out = self.layer_forward(l, x, past, ctx, Some(u))?.0;
+                }
+            }
+        }
+        Ok((out, kv))
+    }
+
+    fn layer_forward(
+        &self,
+        l: usize,
+        x: &Tensor,
+        past: Option<&(Tensor, Tensor)>,
+        ctx: &LayerCtx,
+        uaor: Option<&Uaor>,
+    ) -> Result<(Tensor, (Tensor, Tensor))> {
+        let layer = &self.layers[l];
+        let h = layer.input_layernorm.forward(x)?;
+        let (k, v) = layer.self_attn.keys_values(&h, &ctx.rope)?;
+        let kv = match past {
+            Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
+            None => (k, v),
+        };
+        let attn = layer.self_attn.attend(&h, &ctx.rope, &kv, ctx.mask.as_ref())?;
+        let attn = self.inject(l, Site::Attention, &h, attn, ctx, uaor)?;
+        let x = (x + attn)?;
+        let h = layer.post_attention_layernorm.forward(&x)?;
+        let f = layer.mlp.forward(&h)?;
+        let f = self.inject(l, Site::Ffn, &h, f, ctx, uaor)?;
+        Ok(((x + f)?, kv))
+    }
+
+    /// Replaces, per marked sample, the sub-layer output `f` by its UaOR blend; others keep
+    /// `f` bit for bit.
+    fn inject(&self, l: usize, site: Site, x: &Tensor, f: Tensor, ctx: &LayerCtx, uaor: Option<&Uaor>) -> Result<Tensor> {
+        let Some(u) = uaor else { return Ok(f) };
+        if !u.controller.any_injection(l, site) {
+            return Ok(f);
+        }
+        let mut rows = Vec::with_capacity(f.dim(0)?);
+        for b in 0..f.dim(0)? {
+            let fb = f.get(b)?;
+            let memory = u.samples.get(b).and_then(|s| s.memory.as_ref());
+            rows.push(match (u.controller.injection(l, site, b), memory) {
+                (Some(p), Some(m)) => uaor::reinject(&x.get(b)?, &fb, m, ctx.real_rows[b].as_ref(), p)?,
+                _ => fb,
+            });
+        }
+        Ok(Tensor::stack(&rows, 0)?)
+    }
+
+    /// Action Entropy of layer `l`'s output for the samples that want it: only their action
+    /// rows go through the final norm and LM head, in one projection for the batch.
+    fn lens_entropies(&self, l: usize, out: &Tensor, u: &Uaor) -> Result<Vec<Option<f32>>> {
+        let batch = out.dim(0)?;
+        let mut picked = Vec::new();
+        let mut spans = vec![None; batch];
+        let mut offset = 0;
+        for (b, span) in spans.iter_mut().enumerate() {
+            let positions = u.samples.get(b).map_or(&[][..], |s| &s.action_positions[..]);
+            if !u.controller.wants_entropy(l, b) || positions.is_empty() {
+                continue;
+            }
+            let idx: Vec<u32> = positions.iter().map(|&p| p as u32).collect();
+            picked.push(out.get(b)?.index_select(&Tensor::new(idx.as_slice(), &self.device)?, 0)?);
+            *span = Some((offset, idx.len()));
+            offset += idx.len();
+        }
+        if picked.is_empty() {
+            return Ok(spans.iter().map(|_| None).collect());
+        }
+        let logits = self.logits(&self.norm.forward(&Tensor::cat(&picked, 0)?)?)?;
+        spans
+            .iter()
+            .enumerate()
+            .map(|(b, span)| {
+                let Some((start, n)) = *span else { return Ok(None) };
+                let k = u.controller.top_k(b);
+                Ok(Some(uaor::action_entropy(&logits.narrow(0, start, n)?, k)?))
+            })
+            .collect()
+    }
+}
