@@ -32,6 +32,8 @@ pub enum Error {
     },
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
+    #[error("tokenizer has no token `{token}`")]
+    MissingToken { token: String },
     #[error("invalid input `{field}`: {message}")]
     InvalidInput { field: String, message: String },
 }

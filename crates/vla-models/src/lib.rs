@@ -6,6 +6,9 @@
 pub mod checkpoint;
 pub mod decoder;
 pub mod error;
+pub mod heads;
+pub mod image;
+pub mod projector;
 pub mod vision;
 
 pub use error::{Error, Result};

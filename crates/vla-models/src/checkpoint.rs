@@ -1,1 +1,0 @@
-//! Checkpoint loading (placeholder, being written).

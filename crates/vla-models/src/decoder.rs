@@ -1,1 +1,0 @@
-//! Generic decoder (placeholder, being written).

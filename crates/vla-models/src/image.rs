@@ -1,0 +1,163 @@
+//! Images as policies take them, and the OpenVLA-style pixel preprocessing: TensorFlow's
+//! antialiased Lanczos-3 resize and the 90 %-area centre crop (`crop_and_resize`, bilinear).
+
+use crate::{Error, Result};
+
+/// A decoded RGB image, rows top to bottom, `data.len() == width * height * 3`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
+        if width == 0 || height == 0 || data.len() != width * height * 3 {
+            return Err(Error::InvalidInput {
+                field: "image".into(),
+                message: format!("{} bytes is not {width}x{height}x3", data.len()),
+            });
+        }
+        Ok(Self { width, height, data })
+    }
+}
+
+fn lanczos3(x: f64) -> f64 {
+    let sinc = |x: f64| if x == 0.0 { 1.0 } else { (std::f64::consts::PI * x).sin() / (std::f64::consts::PI * x) };
+    if x.abs() < 3.0 { sinc(x) * sinc(x / 3.0) } else { 0.0 }
+}
+
+/// Per output index: first input index and normalized weights (TF `ScaleAndTranslate`
+/// with antialias: the kernel widens by 1/scale when shrinking; out-of-range taps drop out).
+fn lanczos_taps(input: usize, output: usize) -> Vec<(usize, Vec<f64>)> {
+    let scale = output as f64 / input as f64;
+    let kscale = if scale < 1.0 { 1.0 / scale } else { 1.0 };
+    let radius = 3.0 * kscale;
+    (0..output)
+        .map(|i| {
+            let center = (i as f64 + 0.5) / scale;
+            let lo = ((center - radius).floor().max(0.0)) as usize;
+            let hi = ((center + radius).ceil() as usize).min(input);
+            let w: Vec<f64> = (lo..hi).map(|j| lanczos3((j as f64 + 0.5 - center) / kscale)).collect();
+            let sum: f64 = w.iter().sum();
+            (lo, w.into_iter().map(|v| if sum != 0.0 { v / sum } else { 0.0 }).collect())
+        })
+        .collect()
+}
+
+/// Resizes to `out_w x out_h` with antialiased Lanczos-3 (rows, then columns, in f64), then
+/// rounds and clips to u8 as OpenVLA's `tf.image.resize(..., "lanczos3", antialias=True)`.
+pub fn resize_lanczos3(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
+    let (w, h) = (img.width, img.height);
+    let xt = lanczos_taps(w, out_w);
+    let yt = lanczos_taps(h, out_h);
+    let mut tmp = vec![0f64; out_w * h * 3];
+    for y in 0..h {
+        for (ox, (lo, ws)) in xt.iter().enumerate() {
+            for c in 0..3 {
+                let s: f64 = ws.iter().enumerate().map(|(k, wt)| wt * img.data[(y * w + lo + k) * 3 + c] as f64).sum();
+                tmp[(y * out_w + ox) * 3 + c] = s;
+            }
+        }
+    }
+    let mut data = vec![0u8; out_w * out_h * 3];
+    for (oy, (lo, ws)) in yt.iter().enumerate() {
+        for x in 0..out_w {
+            for c in 0..3 {
+                let s: f64 = ws.iter().enumerate().map(|(k, wt)| wt * tmp[((lo + k) * out_w + x) * 3 + c]).sum();
+                data[(oy * out_w + x) * 3 + c] = s.round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    RgbImage { width: out_w, height: out_h, data }
+}
+
+/// OpenVLA-OFT's evaluation centre crop: a box of `crop_scale` area (side √scale), bilinear
+/// `crop_and_resize` back to the same size on [0, 1] floats, then TF's float→u8
+/// conversion (×255.5, truncated).
+pub fn center_crop(img: &RgbImage, crop_scale: f64) -> RgbImage {
+    let side = crop_scale.sqrt();
+    let start = (1.0 - side) / 2.0;
+    let (w, h) = (img.width, img.height);
+    let px = |x: usize, y: usize, c: usize| img.data[(y * w + x) * 3 + c] as f64 / 255.0;
+    let coord = |i: usize, n: usize| {
+        let step = if n > 1 { side * (n - 1) as f64 / (n - 1) as f64 } else { 0.0 };
+        start * (n - 1) as f64 + i as f64 * step
+    };
+    let mut data = vec![0u8; w * h * 3];
+    for oy in 0..h {
+        let sy = coord(oy, h);
+        let (y0, fy) = (sy.floor() as usize, sy - sy.floor());
+        let y1 = (y0 + 1).min(h - 1);
+        for ox in 0..w {
+            let sx = coord(ox, w);
+            let (x0, fx) = (sx.floor() as usize, sx - sx.floor());
+            let x1 = (x0 + 1).min(w - 1);
+            for c in 0..3 {
+                let top = px(x0, y0, c) + (px(x1, y0, c) - px(x0, y0, c)) * fx;
+                let bottom = px(x0, y1, c) + (px(x1, y1, c) - px(x0, y1, c)) * fx;
+                let v = (top + (bottom - top) * fy).clamp(0.0, 1.0);
+                data[(oy * w + ox) * 3 + c] = (v * 255.5).min(255.0) as u8;
+            }
+        }
+    }
+    RgbImage { width: w, height: h, data }
+}
+
+/// To `size x size` (resized only when it is not already), optionally centre-cropped.
+pub fn prepare(img: &RgbImage, size: usize, crop: Option<f64>) -> RgbImage {
+    let sized = if img.width == size && img.height == size { img.clone() } else { resize_lanczos3(img, size, size) };
+    match crop {
+        Some(scale) => center_crop(&sized, scale),
+        None => sized,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gradient(w: usize, h: usize) -> RgbImage {
+        let data = (0..w * h * 3).map(|i| ((i / 3) % w * 255 / (w - 1).max(1)) as u8).collect();
+        RgbImage::new(w, h, data).unwrap()
+    }
+
+    #[test]
+    fn resize_keeps_constants_and_same_size_is_identity() {
+        let flat = RgbImage::new(16, 12, vec![77; 16 * 12 * 3]).unwrap();
+        assert!(resize_lanczos3(&flat, 7, 5).data.iter().all(|&v| v == 77));
+        let g = gradient(9, 9);
+        assert_eq!(resize_lanczos3(&g, 9, 9), g);
+        assert_eq!(prepare(&g, 9, None), g);
+    }
+
+    #[test]
+    fn lanczos_weights_sum_to_one() {
+        for (lo, ws) in lanczos_taps(256, 224) {
+            assert!(lo < 256);
+            assert!((ws.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn center_crop_is_a_zoom_about_the_center() {
+        let flat = RgbImage::new(10, 10, vec![200; 300]).unwrap();
+        // 200/255*255.5 = 200.39 → 200: constant images survive the float round trip.
+        assert!(center_crop(&flat, 0.9).data.iter().all(|&v| v == 200));
+        // A horizontal ramp stays monotone and loses its extremes to the crop.
+        let g = gradient(32, 4);
+        let c = center_crop(&g, 0.9);
+        let row: Vec<u8> = (0..32).map(|x| c.data[x * 3]).collect();
+        assert!(row.windows(2).all(|p| p[0] <= p[1]));
+        assert!(row[0] > 0 && row[31] < 255);
+        // Full-area crop is the identity (up to the ×255.5 conversion, exact for u8).
+        assert_eq!(center_crop(&g, 1.0), g);
+    }
+
+    #[test]
+    fn wrong_byte_count_is_an_error_naming_the_field() {
+        let err = RgbImage::new(4, 4, vec![0; 10]).unwrap_err();
+        assert!(err.to_string().contains("`image`"), "{err}");
+    }
+}
