@@ -8,7 +8,10 @@ pub mod decoder;
 pub mod error;
 pub mod heads;
 pub mod image;
+pub mod normalize;
+pub mod policies;
 pub mod projector;
+pub mod synth;
 pub mod vision;
 
 pub use error::{Error, Result};

@@ -1,0 +1,72 @@
+//! Policies: one file per model family, each composing the shared modules with its own
+//! sequence assembly, all behind one [`Policy`] trait.
+
+pub mod openvla_oft;
+
+use serde::{Deserialize, Serialize};
+use uaor::{Params, Trace};
+
+use crate::image::RgbImage;
+use crate::Result;
+
+/// What a client needs before its first call.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyInfo {
+    pub family: String,
+    /// Camera images per observation, in order (e.g. primary, wrist).
+    pub cameras: Vec<String>,
+    /// Square side images are resized to.
+    pub image_size: usize,
+    /// Proprio width, `None` when the model takes none.
+    pub proprio_dim: Option<usize>,
+    pub action_dim: usize,
+    /// Actions per chunk.
+    pub horizon: usize,
+    pub num_layers: usize,
+    /// The model's default UaOR settings (`None` = off by default).
+    pub default_uaor: Option<Params>,
+    /// Declared per-dimension action bounds (from the checkpoint's statistics).
+    pub action_low: Vec<f64>,
+    pub action_high: Vec<f64>,
+}
+
+/// One robot observation, decoded and typed.
+#[derive(Clone, Debug)]
+pub struct Observation {
+    pub images: Vec<RgbImage>,
+    pub proprio: Option<Vec<f32>>,
+    pub instruction: String,
+}
+
+/// Per-request options.
+#[derive(Clone, Debug, Default)]
+pub struct PredictOptions {
+    /// `None` = UaOR off for this request.
+    pub uaor: Option<Params>,
+    pub trace: bool,
+    /// Override the checkpoint's centre-crop default.
+    pub center_crop: Option<bool>,
+    pub seed: Option<u64>,
+}
+
+/// Per-layer trace of one forward, or one per decoding step (autoregressive models).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PolicyTrace {
+    Steps { steps: Vec<Trace> },
+    Single(Trace),
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prediction {
+    /// Un-normalized actions `[horizon][action_dim]`.
+    pub actions: Vec<Vec<f64>>,
+    pub trace: Option<PolicyTrace>,
+}
+
+/// A loaded policy. `predict` runs a batch; each sample's answer does not depend on the
+/// others (UaOR decides per sample).
+pub trait Policy: Send {
+    fn info(&self) -> &PolicyInfo;
+    fn predict(&self, batch: &[(Observation, PredictOptions)]) -> Result<Vec<Prediction>>;
+}

@@ -1,0 +1,178 @@
+//! Seeded random checkpoints in each family's official layout, for tests, demos and
+//! benchmarks (no download). Sizes travel in the config fields of
+//! `shared/spec/checkpoint-extensions.md`, so the ordinary loaders read them back.
+
+pub mod openvla_oft;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use serde_json::{json, Value};
+
+use crate::{Error, Result};
+
+/// Named preset sizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Size {
+    /// Seconds to load and run on a CPU; for tests and the demo server.
+    Tiny,
+    /// The benchmark size (decoder: 8 layers, d 1024, vocab 32064).
+    Bench,
+}
+
+impl std::str::FromStr for Size {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "tiny" => Ok(Size::Tiny),
+            "bench" => Ok(Size::Bench),
+            other => Err(Error::Config(format!("size `{other}` is not one of tiny, bench"))),
+        }
+    }
+}
+
+/// Seeded normal samples (SplitMix64 + Box-Muller): the same seed gives the same
+/// checkpoint on every machine.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed ^ 0x5EED_0F_C0FFEE)
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    pub fn normal(&mut self, n: usize, mean: f32, std: f32) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                let (u1, u2) = (self.uniform(), self.uniform());
+                let z = (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
+                mean + std * z as f32
+            })
+            .collect()
+    }
+}
+
+/// Collects named tensors as they are generated.
+pub struct TensorSet {
+    pub rng: Rng,
+    pub tensors: Vec<(String, Tensor)>,
+    dtype: DType,
+}
+
+impl TensorSet {
+    pub fn new(seed: u64, dtype: DType) -> Self {
+        Self { rng: Rng::new(seed), tensors: Vec::new(), dtype }
+    }
+
+    pub fn normal(&mut self, name: impl Into<String>, shape: &[usize], mean: f32, std: f32) -> Result<()> {
+        let n = shape.iter().product();
+        let t = Tensor::from_vec(self.rng.normal(n, mean, std), shape, &Device::Cpu)?.to_dtype(self.dtype)?;
+        self.tensors.push((name.into(), t));
+        Ok(())
+    }
+
+    /// A Linear `[out, in]` with 1/√in weights, and a small bias when asked.
+    pub fn linear(&mut self, name: &str, inp: usize, out: usize, bias: bool) -> Result<()> {
+        self.normal(format!("{name}.weight"), &[out, inp], 0.0, 1.0 / (inp as f32).sqrt())?;
+        if bias {
+            self.normal(format!("{name}.bias"), &[out], 0.0, 0.02)?;
+        }
+        Ok(())
+    }
+
+    /// A LayerNorm (`bias`) or RMSNorm weight near its identity.
+    pub fn norm(&mut self, name: &str, size: usize, mean: f32, bias: bool) -> Result<()> {
+        self.normal(format!("{name}.weight"), &[size], mean, 0.1)?;
+        if bias {
+            self.normal(format!("{name}.bias"), &[size], 0.0, 0.02)?;
+        }
+        Ok(())
+    }
+
+    pub fn take_prefixed(&mut self, prefix: &str) -> HashMap<String, Tensor> {
+        let (mine, rest): (Vec<_>, Vec<_>) = std::mem::take(&mut self.tensors).into_iter().partition(|(k, _)| k.starts_with(prefix));
+        self.tensors = rest;
+        mine.into_iter().collect()
+    }
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+    move |source| Error::Io { path: path.into(), source }
+}
+
+pub fn write_json(path: &Path, value: &Value) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| Error::Json { path: path.into(), source })?;
+    std::fs::write(path, text).map_err(io_err(path))
+}
+
+/// Writes `shards` as `model-0000i-of-0000n.safetensors` plus the HF index.
+pub fn write_sharded(dir: &Path, shards: Vec<HashMap<String, Tensor>>) -> Result<()> {
+    let n = shards.len();
+    let mut weight_map = serde_json::Map::new();
+    let mut total = 0usize;
+    for (i, shard) in shards.iter().enumerate() {
+        let name = format!("model-{:05}-of-{:05}.safetensors", i + 1, n);
+        for (k, t) in shard {
+            weight_map.insert(k.clone(), json!(name));
+            total += t.elem_count() * t.dtype().size_in_bytes();
+        }
+        candle_core::safetensors::save(shard, dir.join(&name))?;
+    }
+    let index = json!({"metadata": {"total_size": total}, "weight_map": weight_map});
+    write_json(&dir.join("model.safetensors.index.json"), &index)
+}
+
+/// A Llama-style (SentencePiece BPE, byte fallback) `tokenizer.json`: `<unk>`, `<s>`,
+/// `</s>`, the 256 byte tokens, `▁` and printable ASCII, so any instruction tokenizes.
+/// Returns the vocabulary size.
+pub fn write_llama_tokenizer(dir: &Path) -> Result<usize> {
+    let mut vocab: Vec<String> = vec!["<unk>".into(), "<s>".into(), "</s>".into()];
+    vocab.extend((0..=255u8).map(|b| format!("<0x{b:02X}>")));
+    vocab.push("\u{2581}".into());
+    vocab.extend((0x21u8..0x7f).map(|c| (c as char).to_string()));
+    let vmap: serde_json::Map<String, Value> = vocab.iter().enumerate().map(|(i, t)| (t.clone(), json!(i))).collect();
+    let special = |id: usize, s: &str| json!({"id": id, "content": s, "single_word": false, "lstrip": false, "rstrip": false, "normalized": false, "special": true});
+    let tok = json!({
+        "version": "1.0", "truncation": null, "padding": null,
+        "added_tokens": [special(0, "<unk>"), special(1, "<s>"), special(2, "</s>")],
+        "normalizer": {"type": "Sequence", "normalizers": [
+            {"type": "Prepend", "prepend": "\u{2581}"},
+            {"type": "Replace", "pattern": {"String": " "}, "content": "\u{2581}"}]},
+        "pre_tokenizer": null,
+        "post_processor": {"type": "TemplateProcessing",
+            "single": [{"SpecialToken": {"id": "<s>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}}],
+            "pair": [{"SpecialToken": {"id": "<s>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}},
+                     {"SpecialToken": {"id": "<s>", "type_id": 1}}, {"Sequence": {"id": "B", "type_id": 1}}],
+            "special_tokens": {"<s>": {"id": "<s>", "ids": [1], "tokens": ["<s>"]}}},
+        "decoder": {"type": "Sequence", "decoders": [
+            {"type": "Replace", "pattern": {"String": "\u{2581}"}, "content": " "},
+            {"type": "ByteFallback"}, {"type": "Fuse"},
+            {"type": "Strip", "content": " ", "start": 1, "stop": 0}]},
+        "model": {"type": "BPE", "dropout": null, "unk_token": "<unk>", "continuing_subword_prefix": null,
+            "end_of_word_suffix": null, "fuse_unk": true, "byte_fallback": true, "ignore_merges": false,
+            "vocab": vmap, "merges": []}
+    });
+    write_json(&dir.join("tokenizer.json"), &tok)?;
+    let cfg = json!({"add_bos_token": true, "add_eos_token": false, "bos_token": "<s>", "eos_token": "</s>",
+        "unk_token": "<unk>", "pad_token": "<PAD>", "legacy": true, "model_max_length": 2048,
+        "tokenizer_class": "LlamaTokenizer"});
+    write_json(&dir.join("tokenizer_config.json"), &cfg)?;
+    write_json(&dir.join("special_tokens_map.json"), &json!({"bos_token": "<s>", "eos_token": "</s>", "unk_token": "<unk>", "pad_token": "<PAD>"}))?;
+    Ok(vocab.len())
+}
+
+pub fn create_dir(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(io_err(dir))
+}

@@ -1,0 +1,54 @@
+//! Command-line interface: one subcommand per job.
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Parser)]
+#[command(name = "vla-serve", version, about = "Serve vision-language-action policies with UaOR")]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a seeded random checkpoint in a family's official layout.
+    Synth(crate::synth::SynthArgs),
+    /// Predict one action chunk offline from a checkpoint directory.
+    Predict(crate::predict::PredictArgs),
+}
+
+/// `--trigger` values.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum TriggerArg {
+    Entropy,
+    All,
+    Random,
+    None,
+}
+
+/// Model dtype on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum DtypeArg {
+    F32,
+    Bf16,
+    F16,
+}
+
+impl DtypeArg {
+    pub fn dtype(self) -> candle_core::DType {
+        match self {
+            DtypeArg::F32 => candle_core::DType::F32,
+            DtypeArg::Bf16 => candle_core::DType::BF16,
+            DtypeArg::F16 => candle_core::DType::F16,
+        }
+    }
+}
+
+impl Cli {
+    pub fn run(self) -> anyhow::Result<()> {
+        match self.command {
+            Command::Synth(a) => crate::synth::run(a),
+            Command::Predict(a) => crate::predict::run(a),
+        }
+    }
+}

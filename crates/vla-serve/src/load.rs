@@ -1,0 +1,44 @@
+//! Loading a policy from a checkpoint directory by its `config.json`'s family.
+
+use std::path::Path;
+
+use anyhow::Context;
+use candle_core::DType;
+use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
+use vla_models::policies::Policy;
+
+/// Serving choices that apply to every family.
+#[derive(Clone, Debug)]
+pub struct LoadChoices {
+    pub dtype: DType,
+    pub unnorm_key: Option<String>,
+    pub num_images: Option<usize>,
+    pub center_crop: Option<bool>,
+    pub default_uaor: Option<uaor::Params>,
+}
+
+fn model_type(dir: &Path) -> anyhow::Result<String> {
+    let path = dir.join("config.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    Ok(v.get("model_type").and_then(|m| m.as_str()).unwrap_or_default().to_string())
+}
+
+pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn Policy>> {
+    let dir = vla_models::checkpoint::resolve(spec)?;
+    match model_type(&dir)?.as_str() {
+        "openvla" => {
+            let d = OftOptions::default();
+            let opts = OftOptions {
+                dtype: choices.dtype,
+                unnorm_key: choices.unnorm_key.clone(),
+                num_images: choices.num_images.unwrap_or(d.num_images),
+                center_crop: choices.center_crop.unwrap_or(d.center_crop),
+                default_uaor: choices.default_uaor.clone(),
+                ..d
+            };
+            Ok(Box::new(OpenVlaOft::load(&dir, opts).with_context(|| format!("loading OpenVLA-OFT from {}", dir.display()))?))
+        }
+        other => anyhow::bail!("{}: model_type `{other}` is not a supported policy family", dir.display()),
+    }
+}

@@ -1,0 +1,119 @@
+//! `vla-serve predict`: one observation in, one action chunk out, as the contract JSON.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use serde_json::json;
+use uaor::{Params, Trigger};
+use vla_models::policies::{Observation, PredictOptions};
+
+use crate::cli::{DtypeArg, TriggerArg};
+use crate::load::{load_policy, LoadChoices};
+
+#[derive(Args)]
+pub struct PredictArgs {
+    /// Checkpoint directory or `hf://org/repo`.
+    #[arg(long)]
+    checkpoint: String,
+    #[arg(long)]
+    instruction: String,
+    /// PNG/JPEG images in camera order (primary first); repeat the flag.
+    #[arg(long = "image")]
+    images: Vec<PathBuf>,
+    /// Comma-separated proprio values.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    proprio: Option<Vec<f32>>,
+    /// `off` disables UaOR.
+    #[arg(long)]
+    uaor: Option<String>,
+    #[arg(long)]
+    gamma: Option<f32>,
+    #[arg(long)]
+    alpha: Option<f32>,
+    #[arg(long, value_enum)]
+    trigger: Option<TriggerArg>,
+    /// Rate of the `random` trigger.
+    #[arg(long, default_value_t = 0.3)]
+    random_rate: f32,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    no_center_crop: bool,
+    #[arg(long)]
+    unnorm_key: Option<String>,
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: DtypeArg,
+    #[arg(long)]
+    trace: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+impl PredictArgs {
+    fn uaor_params(&self) -> anyhow::Result<Option<Params>> {
+        match self.uaor.as_deref() {
+            Some("off") => {
+                anyhow::ensure!(self.gamma.is_none() && self.alpha.is_none() && self.trigger.is_none(), "--uaor off conflicts with --gamma/--alpha/--trigger");
+                return Ok(None);
+            }
+            Some("on") | None => {}
+            Some(other) => anyhow::bail!("--uaor: expected `off` or `on`, got `{other}`"),
+        }
+        let d = Params::default();
+        let trigger = match self.trigger {
+            None | Some(TriggerArg::Entropy) => Trigger::Entropy,
+            Some(TriggerArg::All) => Trigger::All,
+            Some(TriggerArg::None) => Trigger::None,
+            Some(TriggerArg::Random) => Trigger::Random { rate: self.random_rate, seed: self.seed.unwrap_or(0) },
+        };
+        let p = Params { gamma: self.gamma.unwrap_or(d.gamma), alpha: self.alpha.unwrap_or(d.alpha), trigger, ..d };
+        p.validate()?;
+        Ok(Some(p))
+    }
+
+    fn observation(&self) -> anyhow::Result<Observation> {
+        let images = self
+            .images
+            .iter()
+            .enumerate()
+            .map(|(i, path)| {
+                let bytes = std::fs::read(path).with_context(|| format!("--image {}", path.display()))?;
+                crate::decode::decode_image(&bytes, &format!("--image[{i}] {}", path.display()))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(Observation { images, proprio: self.proprio.clone(), instruction: self.instruction.clone() })
+    }
+}
+
+pub fn run(a: PredictArgs) -> anyhow::Result<()> {
+    let params = a.uaor_params()?;
+    let obs = a.observation()?;
+    let choices = LoadChoices {
+        dtype: a.dtype.dtype(),
+        unnorm_key: a.unnorm_key.clone(),
+        num_images: Some(a.images.len()).filter(|n| *n > 0),
+        center_crop: None,
+        default_uaor: None,
+    };
+    let policy = load_policy(&a.checkpoint, &choices)?;
+    let opts = PredictOptions { uaor: params, trace: a.trace, center_crop: a.no_center_crop.then_some(false), seed: a.seed };
+    let mut out = policy.predict(&[(obs, opts)])?;
+    let pred = out.pop().context("the policy returned no prediction")?;
+    let mut body = json!({"actions": pred.actions});
+    if let Some(trace) = &pred.trace {
+        body["trace"] = serde_json::to_value(trace)?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&body)?);
+    } else {
+        for (t, row) in pred.actions.iter().enumerate() {
+            let cells: Vec<String> = row.iter().map(|v| format!("{v:+.5}")).collect();
+            println!("t={t:<2} {}", cells.join(" "));
+        }
+        if let Some(trace) = body.get("trace") {
+            println!("trace: {trace}");
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,37 @@
+//! `vla-serve synth FAMILY --size tiny|bench --out DIR`.
+
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+use vla_models::synth::{self, Size};
+
+use crate::cli::DtypeArg;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Family {
+    #[value(name = "openvla-oft")]
+    OpenvlaOft,
+}
+
+#[derive(Args)]
+pub struct SynthArgs {
+    family: Family,
+    #[arg(long, default_value = "tiny")]
+    size: String,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Stored dtype (the official checkpoints are bf16).
+    #[arg(long, value_enum, default_value = "bf16")]
+    dtype: DtypeArg,
+}
+
+pub fn run(a: SynthArgs) -> anyhow::Result<()> {
+    let size: Size = a.size.parse()?;
+    match a.family {
+        Family::OpenvlaOft => synth::openvla_oft::synth(&a.out, size, a.seed, a.dtype.dtype())?,
+    }
+    tracing::info!(out = %a.out.display(), "synthesized checkpoint (random weights: its actions are meaningless)");
+    Ok(())
+}
