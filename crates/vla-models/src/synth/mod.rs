@@ -2,6 +2,7 @@
 //! benchmarks (no download). Sizes travel in the config fields of
 //! `shared/spec/checkpoint-extensions.md`, so the ordinary loaders read them back.
 
+pub mod llama;
 pub mod openvla_oft;
 
 use std::collections::HashMap;

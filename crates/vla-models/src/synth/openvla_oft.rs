@@ -18,13 +18,24 @@ struct VitSize {
     mlp_ratio: f64,
 }
 
+/// Llama-2-shaped decoder sizes.
+pub(crate) struct LlamaSize {
+    pub d: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub inter: usize,
+}
+
+impl LlamaSize {
+    /// The benchmark decoder: 8 layers, d 1024, 8 heads, MLP 2752.
+    pub(crate) const BENCH: Self = Self { d: 1024, layers: 8, heads: 8, inter: 2752 };
+    pub(crate) const TINY: Self = Self { d: 64, layers: 4, heads: 4, inter: 128 };
+}
+
 struct Sizes {
     dino: VitSize,
     siglip: VitSize,
-    d: usize,
-    layers: usize,
-    heads: usize,
-    inter: usize,
+    llm: LlamaSize,
     min_vocab: usize,
 }
 
@@ -33,19 +44,13 @@ fn sizes(size: Size) -> Sizes {
         Size::Tiny => Sizes {
             dino: VitSize { embed: 32, depth: 3, heads: 2, mlp_ratio: 4.0 },
             siglip: VitSize { embed: 48, depth: 3, heads: 2, mlp_ratio: 3.7362 },
-            d: 64,
-            layers: 4,
-            heads: 4,
-            inter: 128,
+            llm: LlamaSize::TINY,
             min_vocab: 0,
         },
         Size::Bench => Sizes {
             dino: VitSize { embed: 384, depth: 6, heads: 6, mlp_ratio: 4.0 },
             siglip: VitSize { embed: 384, depth: 6, heads: 6, mlp_ratio: 3.7362 },
-            d: 1024,
-            layers: 8,
-            heads: 8,
-            inter: 2752,
+            llm: LlamaSize::BENCH,
             min_vocab: 32064,
         },
     }
@@ -104,8 +109,10 @@ fn vit(ts: &mut TensorSet, p: &str, v: &VitSize, dino: bool) -> Result<()> {
     Ok(())
 }
 
-fn llama(ts: &mut TensorSet, s: &Sizes, vocab: usize) -> Result<()> {
-    let (d, p) = (s.d, "language_model.model.");
+/// Llama tensors under `root` (`language_model.` here, empty for a plain HF causal LM).
+pub(crate) fn llama(ts: &mut TensorSet, root: &str, s: &LlamaSize, vocab: usize) -> Result<()> {
+    let d = s.d;
+    let p = format!("{root}model.");
     ts.normal(format!("{p}embed_tokens.weight"), &[vocab, d], 0.0, 1.0)?;
     for i in 0..s.layers {
         let b = format!("{p}layers.{i}.");
@@ -120,7 +127,7 @@ fn llama(ts: &mut TensorSet, s: &Sizes, vocab: usize) -> Result<()> {
     }
     ts.norm(&format!("{p}norm"), d, 1.0, false)?;
     // A wide LM head spreads the per-layer Action Entropy instead of pinning it near 1.
-    ts.normal("language_model.lm_head.weight", &[vocab, d], 0.0, 4.0 / (d as f32).sqrt())
+    ts.normal(format!("{root}lm_head.weight"), &[vocab, d], 0.0, 4.0 / (d as f32).sqrt())
 }
 
 fn heads(ts: &mut TensorSet, d: usize) -> Result<()> {
@@ -161,13 +168,18 @@ fn config(s: &Sizes, vocab: usize, pad: usize, stats: &Value) -> Value {
         "timm_model_args": [vit_args(&s.dino, true), vit_args(&s.siglip, false)],
         "pad_token_id": pad, "pad_to_multiple_of": 64, "n_action_bins": 256, "output_projector_states": false,
         "norm_stats": stats, "torch_dtype": "bfloat16",
-        "text_config": {"model_type": "llama", "architectures": ["LlamaForCausalLM"], "vocab_size": vocab,
-            "hidden_size": s.d, "intermediate_size": s.inter, "num_hidden_layers": s.layers,
-            "num_attention_heads": s.heads, "num_key_value_heads": s.heads, "hidden_act": "silu",
-            "max_position_embeddings": 2048, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
-            "rope_scaling": null, "attention_bias": false, "tie_word_embeddings": false,
-            "bos_token_id": 1, "eos_token_id": 2, "pad_token_id": pad, "torch_dtype": "bfloat16"}
+        "text_config": llama_config(&s.llm, vocab, pad)
     })
+}
+
+/// An HF `LlamaConfig` dict.
+pub(crate) fn llama_config(s: &LlamaSize, vocab: usize, pad: usize) -> Value {
+    json!({"model_type": "llama", "architectures": ["LlamaForCausalLM"], "vocab_size": vocab,
+        "hidden_size": s.d, "intermediate_size": s.inter, "num_hidden_layers": s.layers,
+        "num_attention_heads": s.heads, "num_key_value_heads": s.heads, "hidden_act": "silu",
+        "max_position_embeddings": 2048, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
+        "rope_scaling": null, "attention_bias": false, "tie_word_embeddings": false,
+        "bos_token_id": 1, "eos_token_id": 2, "pad_token_id": pad, "torch_dtype": "bfloat16"})
 }
 
 /// Writes the checkpoint into `dir` (created if needed).
@@ -183,10 +195,10 @@ pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {
     vit(&mut ts, "vision_backbone.fused_featurizer.", &s.siglip, false)?;
     let vd = s.dino.embed + s.siglip.embed;
     ts.linear("projector.fc1", vd, 4 * vd, true)?;
-    ts.linear("projector.fc2", 4 * vd, s.d, true)?;
-    ts.linear("projector.fc3", s.d, s.d, true)?;
-    llama(&mut ts, &s, vocab)?;
-    heads(&mut ts, s.d)?;
+    ts.linear("projector.fc2", 4 * vd, s.llm.d, true)?;
+    ts.linear("projector.fc3", s.llm.d, s.llm.d, true)?;
+    llama(&mut ts, "language_model.", &s.llm, vocab)?;
+    heads(&mut ts, s.llm.d)?;
     let vision = ts.take_prefixed("vision_backbone.");
     let mut rest = ts.take_prefixed("projector.");
     rest.extend(ts.take_prefixed("language_model."));
