@@ -200,12 +200,25 @@ def load_sharded_safetensors(ckpt_dir: str) -> "OrderedDict[str, torch.Tensor]":
 
 
 def load_pt_state_dict(path: str) -> "OrderedDict[str, torch.Tensor]":
-    sd = torch.load(path, map_location="cpu", weights_only=True)
+    """A DDP-saved head state dict (`module.` prefix stripped), as f32. `.pt` (torch zip-pickle, the official
+    format) or `.safetensors` (what `vla-serve synth` writes), chosen by the file name's extension."""
+    if path.endswith(".safetensors"):
+        sd = load_file(path)
+    else:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
     out = OrderedDict()
     for k, v in sd.items():
         assert k.startswith("module."), k
         out[k[len("module."):]] = v.float()
     return out
+
+
+def find_head_file(ckpt_dir: str, stem: str) -> str | None:
+    """`{stem}--{S}_checkpoint.pt` or, failing that, `{stem}--{S}_checkpoint.safetensors`; None if neither."""
+    pt = find_one(ckpt_dir, f"{stem}--*_checkpoint.pt")
+    st = find_one(ckpt_dir, f"{stem}--*_checkpoint.safetensors")
+    assert pt is None or st is None or os.path.splitext(pt)[0] == os.path.splitext(st)[0], (pt, st)
+    return pt if pt is not None else st
 
 
 def sub_state(sd: dict, prefix: str) -> "OrderedDict[str, torch.Tensor]":
@@ -227,10 +240,21 @@ def token_id(tok, token: str) -> int:
 class OpenVLAOFTRef:
     """The whole OpenVLA-OFT policy, loaded from an official-layout checkpoint directory."""
 
-    def __init__(self, ckpt_dir: str, unnorm_key: str | None = None, num_images: int = 2, attn: str = "eager"):
+    def __init__(
+        self,
+        ckpt_dir: str,
+        unnorm_key: str | None = None,
+        num_images: int = 2,
+        attn: str = "eager",
+        dtype: torch.dtype = torch.float32,
+    ):
+        """`dtype` is the compute dtype: the weights (whatever their stored dtype, e.g. bf16) are loaded into
+        f32 modules, then every module is cast to `dtype`. Proprio normalization and un-normalization stay
+        in float64 / numpy as upstream; the head's output is read back as f32."""
         from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
 
         self.dir = ckpt_dir
+        self.dtype = dtype
         with open(os.path.join(ckpt_dir, "config.json")) as f:
             self.config = cfg = json.load(f)
         assert cfg["model_type"] == "openvla", cfg["model_type"]
@@ -292,16 +316,26 @@ class OpenVLAOFTRef:
         used = {k for k in sd if k.startswith(("vision_backbone.", "language_model.", "projector."))}
         assert used == set(sd), set(sd) - used
 
-        # --- heads (.pt, DDP `module.` prefix)
-        ah = load_pt_state_dict(find_one(ckpt_dir, "action_head--*_checkpoint.pt"))
+        # --- heads (.pt or .safetensors, DDP `module.` prefix)
+        ah_path = find_head_file(ckpt_dir, "action_head")
+        assert ah_path is not None, f"no action_head--*_checkpoint.{{pt,safetensors}} in {ckpt_dir}"
+        ah = load_pt_state_dict(ah_path)
         self.action_head = L1RegressionActionHead(self.d, ah["model.fc1.weight"].shape[0]).eval()
         self.action_head.load_state_dict(ah, strict=True)
-        pp_path = find_one(ckpt_dir, "proprio_projector--*_checkpoint.pt")
+        pp_path = find_head_file(ckpt_dir, "proprio_projector")
         self.proprio_projector = None
         if pp_path is not None:
             pp = load_pt_state_dict(pp_path)
             self.proprio_projector = ProprioProjector(self.d, pp["fc1.weight"].shape[1]).eval()
             self.proprio_projector.load_state_dict(pp, strict=True)
+
+        # --- compute dtype (no-op for the default f32)
+        if dtype != torch.float32:
+            for mod in [*self.vits, self.llm, self.projector, self.action_head, self.proprio_projector]:
+                if mod is not None:
+                    mod.to(dtype)
+            # RefDecoder kept the f32 RoPE inv_freq it was built with (HF computes cos/sin in f32, then casts)
+            assert self.dec.inv_freq.dtype == torch.float32
 
         # --- tokenizer: ids looked up, never hard-coded
         self.tokenizer = PreTrainedTokenizerFast(tokenizer_file=os.path.join(ckpt_dir, "tokenizer.json"))
@@ -350,13 +384,13 @@ class OpenVLAOFTRef:
     @torch.no_grad()
     def build_inputs(self, images, proprio, instruction: str) -> dict:
         assert len(images) == self.num_images
-        pix = pixel_values(images)
-        feats, per = self.vision_features(pix)
+        pix = pixel_values(images)  # f32
+        feats, per = self.vision_features(pix.to(self.dtype))
         obs_tokens = self.projector(feats)  # [1, N*256, d]
         proprio_norm = None
         if self.proprio_projector is not None:
             proprio_norm = normalize_proprio(proprio, self.proprio_stats)
-            pt = torch.tensor(proprio_norm, dtype=torch.float32).reshape(1, -1)
+            pt = torch.tensor(proprio_norm, dtype=torch.float32).reshape(1, -1).to(self.dtype)
             obs_tokens = torch.cat([obs_tokens, self.proprio_projector(pt)[:, None, :]], dim=1)
         ids = self.prompt_ids(instruction)
         P = len(ids)
@@ -379,11 +413,21 @@ class OpenVLAOFTRef:
         }
 
     @torch.no_grad()
-    def predict(self, images, proprio, instruction: str, uaor: UaorConfig | None = None, causal: bool = False):
+    def predict(
+        self,
+        images,
+        proprio,
+        instruction: str,
+        uaor: UaorConfig | None = None,
+        causal: bool = False,
+        lens_mode: str = "actions",
+    ):
+        """`lens_mode` (UaOR only): "actions" projects just the entropy rows through the LM head; "full" is the
+        author's way (every position, then select the rows) -- same entropies, more work."""
         inp = self.build_inputs(images, proprio, instruction)
         x, L = inp["inputs_embeds"], inp["L"]
         kind = "causal" if causal else "bidirectional"  # causal only to show that it is wrong
-        mask = additive_mask(block_ids_for(kind, 1, L), [L])
+        mask = additive_mask(block_ids_for(kind, 1, L), [L], dtype=x.dtype)
         e0, e1 = inp["entropy_positions"]
         m0, m1 = inp["memory_rows"]
         out = self.dec.forward(
@@ -393,6 +437,7 @@ class OpenVLAOFTRef:
             uaor=uaor,
             action_positions=[list(range(e0, e1))],
             memories=[x[0, m0:m1].clone()],
+            lens_mode=lens_mode,
         )
         h0, h1 = inp["head_positions"]
         rows = out.final[:, h0:h1]

@@ -13,8 +13,18 @@ pub struct Cli {
 enum Command {
     /// Write a seeded random checkpoint in a family's official layout.
     Synth(crate::synth::SynthArgs),
-    /// Predict one action chunk offline from a checkpoint directory.
-    Predict(crate::predict::PredictArgs),
+    /// Predict one action chunk offline from a checkpoint directory, or from a running
+    /// server with `--server URL`.
+    Predict {
+        #[command(flatten)]
+        args: crate::predict::PredictArgs,
+        #[command(flatten)]
+        remote: crate::client::RemoteArgs,
+    },
+    /// Serve policies over REST and gRPC (no arguments: the built-in demo policy).
+    Serve(crate::serve::ServeArgs),
+    /// Time the decoder or a policy (optionally beside the PyTorch reference).
+    Bench(crate::bench::BenchArgs),
 }
 
 /// `--trigger` values.
@@ -48,7 +58,12 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::Synth(a) => crate::synth::run(a),
-            Command::Predict(a) => crate::predict::run(a),
+            Command::Predict { args, remote } => match remote.server.clone() {
+                Some(url) => crate::client::run(&args, &remote, &url),
+                None => crate::predict::run(args),
+            },
+            Command::Serve(a) => crate::serve::run(a),
+            Command::Bench(a) => crate::bench::run(a),
         }
     }
 }

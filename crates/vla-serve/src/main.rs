@@ -1,9 +1,25 @@
 //! `vla-serve`: serve, query and benchmark VLA policies with UaOR.
 
+mod bench;
+mod bench_oft;
 mod cli;
+mod client;
+mod compat;
+mod config;
 mod decode;
+mod demo;
+mod engine;
+mod error;
+mod grpc;
 mod load;
+mod loader;
+mod metrics;
+mod overrides;
 mod predict;
+mod request;
+mod rest;
+mod serve;
+mod service;
 mod synth;
 
 use clap::Parser;

@@ -6,48 +6,48 @@ use anyhow::Context;
 use clap::Args;
 use serde_json::json;
 use uaor::{Params, Trigger};
-use vla_models::policies::{Observation, PredictOptions};
+use vla_models::policies::{Observation, PredictOptions, Prediction};
 
 use crate::cli::{DtypeArg, TriggerArg};
 use crate::load::{load_policy, LoadChoices};
 
 #[derive(Args)]
 pub struct PredictArgs {
-    /// Checkpoint directory or `hf://org/repo`.
+    /// Checkpoint directory or `hf://org/repo` (not with `--server`).
+    #[arg(long, required_unless_present = "server", conflicts_with = "server")]
+    pub(crate) checkpoint: Option<String>,
     #[arg(long)]
-    checkpoint: String,
-    #[arg(long)]
-    instruction: String,
+    pub(crate) instruction: String,
     /// PNG/JPEG images in camera order (primary first); repeat the flag.
     #[arg(long = "image")]
-    images: Vec<PathBuf>,
+    pub(crate) images: Vec<PathBuf>,
     /// Comma-separated proprio values.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-    proprio: Option<Vec<f32>>,
+    pub(crate) proprio: Option<Vec<f32>>,
     /// `off` disables UaOR.
     #[arg(long)]
-    uaor: Option<String>,
+    pub(crate) uaor: Option<String>,
     #[arg(long)]
-    gamma: Option<f32>,
+    pub(crate) gamma: Option<f32>,
     #[arg(long)]
-    alpha: Option<f32>,
+    pub(crate) alpha: Option<f32>,
     #[arg(long, value_enum)]
-    trigger: Option<TriggerArg>,
+    pub(crate) trigger: Option<TriggerArg>,
     /// Rate of the `random` trigger.
     #[arg(long, default_value_t = 0.3)]
-    random_rate: f32,
+    pub(crate) random_rate: f32,
     #[arg(long)]
-    seed: Option<u64>,
+    pub(crate) seed: Option<u64>,
     #[arg(long)]
-    no_center_crop: bool,
+    pub(crate) no_center_crop: bool,
     #[arg(long)]
-    unnorm_key: Option<String>,
+    pub(crate) unnorm_key: Option<String>,
     #[arg(long, value_enum, default_value = "f32")]
-    dtype: DtypeArg,
+    pub(crate) dtype: DtypeArg,
     #[arg(long)]
-    trace: bool,
+    pub(crate) trace: bool,
     #[arg(long)]
-    json: bool,
+    pub(crate) json: bool,
 }
 
 impl PredictArgs {
@@ -96,15 +96,21 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         center_crop: None,
         default_uaor: None,
     };
-    let policy = load_policy(&a.checkpoint, &choices)?;
+    let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;
+    let policy = load_policy(checkpoint, &choices)?;
     let opts = PredictOptions { uaor: params, trace: a.trace, center_crop: a.no_center_crop.then_some(false), seed: a.seed };
     let mut out = policy.predict(&[(obs, opts)])?;
     let pred = out.pop().context("the policy returned no prediction")?;
+    print(&pred, a.json)
+}
+
+/// Prints a chunk as `--json` or a table; shared with `--server` so both print alike.
+pub(crate) fn print(pred: &Prediction, json: bool) -> anyhow::Result<()> {
     let mut body = json!({"actions": pred.actions});
     if let Some(trace) = &pred.trace {
         body["trace"] = serde_json::to_value(trace)?;
     }
-    if a.json {
+    if json {
         println!("{}", serde_json::to_string(&body)?);
     } else {
         for (t, row) in pred.actions.iter().enumerate() {

@@ -11,6 +11,8 @@ use crate::cli::DtypeArg;
 pub enum Family {
     #[value(name = "openvla-oft")]
     OpenvlaOft,
+    /// A plain HF Llama causal LM (the decoder benchmark's model).
+    Llama,
 }
 
 #[derive(Args)]
@@ -31,6 +33,7 @@ pub fn run(a: SynthArgs) -> anyhow::Result<()> {
     let size: Size = a.size.parse()?;
     match a.family {
         Family::OpenvlaOft => synth::openvla_oft::synth(&a.out, size, a.seed, a.dtype.dtype())?,
+        Family::Llama => synth::llama::synth(&a.out, size, a.seed, a.dtype.dtype())?,
     }
     tracing::info!(out = %a.out.display(), "synthesized checkpoint (random weights: its actions are meaningless)");
     Ok(())

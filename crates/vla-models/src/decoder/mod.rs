@@ -144,6 +144,15 @@ impl Decoder {
         Self::new(cfg, vb.pp("model"), head)
     }
 
+    /// Loads an HF causal-LM directory (`config.json` + `model.safetensors` or shards).
+    pub fn from_hf_dir(dir: &std::path::Path, dtype: DType, device: &Device) -> Result<Self> {
+        let path = dir.join("config.json");
+        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
+        let cfg = DecoderConfig::from_json(&text)?;
+        let vb = crate::checkpoint::Weights::open(dir)?.var_builder(dtype, device)?;
+        Self::load_causal_lm(&cfg, vb)
+    }
+
     pub fn config(&self) -> &DecoderConfig {
         &self.cfg
     }

@@ -1,0 +1,99 @@
+#!/usr/bin/env python3
+"""A vla-serve gRPC client (grpcio) that runs a short control loop.
+
+Setup:  pip install grpcio grpcio-tools
+Usage:  python3 clients/python/vla_client.py --server 127.0.0.1:50051 --steps 20
+
+The stubs are generated from proto/vla/v1/policy.proto at start-up (into a temp dir), so the
+repository holds no generated code. The loop sends synthetic frames, so the demo model's
+actions are as meaningless as its weights; swap `frame()` for real cameras.
+"""
+
+import argparse
+import importlib
+import json
+import os
+import pathlib
+import random
+import sys
+import tempfile
+import time
+
+import grpc
+from grpc_tools import protoc
+
+PROTO_ROOT = pathlib.Path(__file__).resolve().parents[2] / "proto"
+
+
+def load_stubs():
+    """Compiles the proto and imports (policy_pb2, policy_pb2_grpc)."""
+    out = tempfile.mkdtemp(prefix="vla-proto-")
+    proto = PROTO_ROOT / "vla" / "v1" / "policy.proto"
+    include = pathlib.Path(protoc.__file__).parent / "_proto"
+    rc = protoc.main(["protoc", f"-I{PROTO_ROOT}", f"-I{include}", f"--python_out={out}",
+                      f"--grpc_python_out={out}", str(proto)])
+    if rc != 0:
+        raise SystemExit(f"protoc failed on {proto} (exit {rc})")
+    sys.path.insert(0, out)
+    return importlib.import_module("vla.v1.policy_pb2"), importlib.import_module("vla.v1.policy_pb2_grpc")
+
+
+def frame(pb, size, rng):
+    """A synthetic RGB camera frame as a raw uint8 image."""
+    data = bytes(rng.randrange(256) for _ in range(size * size * 3))
+    return pb.Image(raw=pb.RawImage(data=data, height=size, width=size, channels=3))
+
+
+def observations(pb, info, steps, instruction, seed):
+    rng = random.Random(seed)
+    size = info.image_size or 224
+    for t in range(steps):
+        yield pb.Observation(
+            model=info.name,
+            instruction=instruction,
+            images=[frame(pb, size, rng) for _ in info.cameras],
+            proprio=[rng.uniform(-1, 1) for _ in range(info.proprio_dim)] if info.HasField("proprio_dim") else [],
+            trace=True,
+            timestep=t,
+            timestamp=time.time(),
+        )
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--server", default="127.0.0.1:50051")
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--instruction", default="pick up the black bowl")
+    ap.add_argument("--model", default="")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--token", default=os.environ.get("VLA_SERVE_AUTH_TOKEN", ""))
+    args = ap.parse_args()
+
+    pb, pb_grpc = load_stubs()
+    metadata = [("authorization", f"Bearer {args.token}")] if args.token else []
+    with grpc.insecure_channel(args.server) as channel:
+        stub = pb_grpc.PolicyServiceStub(channel)
+        models = stub.ListModels(pb.ListModelsRequest(), metadata=metadata, timeout=10).models
+        info = next((m for m in models if m.name == args.model), None) if args.model else models[0]
+        if info is None:
+            raise SystemExit(f"no model {args.model!r}; serving {[m.name for m in models]}")
+        started = time.time()
+        timesteps, shapes, injected = [], set(), 0
+        for chunk in stub.Session(observations(pb, info, args.steps, args.instruction, args.seed),
+                                  metadata=metadata, timeout=120):
+            timesteps.append(chunk.timestep)
+            shapes.add(tuple(chunk.shape))
+            injected += sum(layer.injected for layer in chunk.trace.layers)
+        elapsed = time.time() - started
+    print(json.dumps({
+        "model": info.name,
+        "steps": len(timesteps),
+        "in_order": timesteps == list(range(args.steps)),
+        "shapes": sorted(list(s) for s in shapes),
+        "injected_layers": injected,
+        "hz": round(len(timesteps) / elapsed, 2) if elapsed > 0 else None,
+    }))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+//! `vla-serve bench`: medians of the decoder forward (UaOR off / entropy / all) at the
+//! bench size, optionally beside the PyTorch eager reference on the same weights and
+//! thread count (`tools/reference/bench_decoder_torch.py`, run as a child process).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use clap::{Args, ValueEnum};
+use serde_json::{json, Value};
+use uaor::{Controller, Params, SampleRequest, Trigger};
+use vla_models::decoder::{AttentionMask, Decoder, DecoderInput, Uaor, UaorSample};
+use vla_models::synth::{self, Size};
+
+use crate::cli::DtypeArg;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Target {
+    /// The generic decoder alone (HF Llama checkpoint).
+    Decoder,
+    /// The full OpenVLA-OFT policy forward.
+    Oft,
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    target: Target,
+    /// Checkpoint directory; synthesized at the bench size when absent.
+    #[arg(long)]
+    pub(crate) checkpoint: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "f32")]
+    pub(crate) dtype: DtypeArg,
+    #[arg(long, default_value_t = 10)]
+    pub(crate) iters: usize,
+    #[arg(long, default_value_t = 2)]
+    pub(crate) warmup: usize,
+    #[arg(long, default_value_t = 600)]
+    n: usize,
+    #[arg(long, default_value_t = 56)]
+    n_actions: usize,
+    #[arg(long, default_value_t = 513)]
+    n_memory: usize,
+    #[arg(long, default_value_t = 0.8)]
+    pub(crate) gamma: f32,
+    /// Also run the PyTorch eager reference (needs python3 with torch + transformers).
+    #[arg(long)]
+    pub(crate) torch: bool,
+    #[arg(long, default_value_t = 2)]
+    pub(crate) threads: usize,
+}
+
+pub(crate) fn default_checkpoint(name: &str) -> PathBuf {
+    std::env::temp_dir().join("vla-serve-bench").join(name)
+}
+
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+struct Workload {
+    decoder: Decoder,
+    embeds: Tensor,
+    samples: Vec<UaorSample>,
+}
+
+fn workload(dir: &Path, a: &BenchArgs) -> anyhow::Result<Workload> {
+    let decoder = Decoder::from_hf_dir(dir, a.dtype.dtype(), &Device::Cpu)?;
+    let vocab = decoder.config().vocab_size as u64;
+    let mut state = 1u64;
+    let ids: Vec<u32> = (0..a.n)
+        .map(|_| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) % vocab) as u32
+        })
+        .collect();
+    let embeds = decoder.embed(&Tensor::new(ids.as_slice(), &Device::Cpu)?)?.unsqueeze(0)?;
+    let memory = embeds.get(0)?.narrow(0, 1, a.n_memory)?;
+    let positions = (a.n - a.n_actions - 1..a.n - 1).collect();
+    Ok(Workload { decoder, embeds, samples: vec![UaorSample { memory: Some(memory), action_positions: positions }] })
+}
+
+/// Median seconds of one configuration, and how many layers it injected.
+fn time_config(w: &Workload, params: Option<Params>, a: &BenchArgs) -> anyhow::Result<(f64, usize)> {
+    let mask = AttentionMask::bidirectional();
+    let mut times = Vec::new();
+    let mut injected = 0;
+    for i in 0..a.warmup + a.iters {
+        let req = SampleRequest { params: params.clone(), trace: false };
+        let mut c = Controller::new(w.decoder.num_layers(), vec![req])?;
+        let t0 = Instant::now();
+        let out = w.decoder.forward(DecoderInput::new(&w.embeds, &mask).with_uaor(Uaor { controller: &mut c, samples: &w.samples }))?;
+        out.hidden.flatten_all()?.get(0)?.to_scalar::<f32>().ok();
+        let dt = t0.elapsed().as_secs_f64();
+        if i >= a.warmup {
+            times.push(dt);
+        }
+        injected = (0..w.decoder.num_layers()).filter(|&l| c.any_injection(l, uaor::Site::Ffn)).count();
+    }
+    Ok((median(times), injected))
+}
+
+/// Runs a `tools/reference` timing script with the shared flags; its JSON lines.
+pub(crate) fn torch_baseline(script: &str, dir: &Path, a: &BenchArgs, extra: &[String]) -> anyhow::Result<Vec<Value>> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference").join(script);
+    let out = Command::new("python3")
+        .arg(&script)
+        .args(["--checkpoint", &dir.display().to_string(), "--dtype", &a.dtype_name(), "--threads", &a.threads.to_string()])
+        .args(["--iters", &a.iters.to_string(), "--warmup", &a.warmup.to_string(), "--gamma", &a.gamma.to_string()])
+        .args(extra)
+        .output()
+        .context("running python3 (torch baseline)")?;
+    anyhow::ensure!(out.status.success(), "torch baseline failed: {}", String::from_utf8_lossy(&out.stderr));
+    Ok(String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+}
+
+impl BenchArgs {
+    fn dtype_name(&self) -> String {
+        format!("{:?}", self.dtype).to_lowercase()
+    }
+
+    pub(crate) fn configs(&self) -> [(&'static str, Option<Params>); 3] {
+        [
+            ("off", None),
+            ("entropy", Some(Params { gamma: self.gamma, ..Params::default() })),
+            ("all", Some(Params { trigger: Trigger::All, ..Params::default() })),
+        ]
+    }
+}
+
+pub fn run(a: BenchArgs) -> anyhow::Result<()> {
+    match a.target {
+        Target::Decoder => bench_decoder(a),
+        Target::Oft => crate::bench_oft::run(&a),
+    }
+}
+
+/// One result line: our median beside the torch one for the same configuration.
+pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: usize, torch: &[Value], extra: Value) {
+    let round = |v: f64, p: f64| (v * p).round() / p;
+    let pt = torch.iter().find(|r| r["config"] == name).and_then(|r| r["median_s"].as_f64());
+    let mut rec = json!({
+        "config": name, "dtype": a.dtype_name(), "threads": a.threads, "iters": a.iters,
+        "injected_layers": injected, "median_s": round(med, 1e4), "overhead_vs_off": round(med / base - 1.0, 1e4),
+        "torch_median_s": pt, "ratio_to_torch": pt.map(|p| round(med / p, 1e3)),
+    });
+    if let (Some(obj), Value::Object(more)) = (rec.as_object_mut(), extra) {
+        obj.extend(more);
+    }
+    println!("{rec}");
+}
+
+fn bench_decoder(a: BenchArgs) -> anyhow::Result<()> {
+    let dir = a.checkpoint.clone().unwrap_or_else(|| default_checkpoint("llama-bench"));
+    if !dir.join("config.json").exists() {
+        tracing::info!(dir = %dir.display(), "synthesizing the bench decoder");
+        synth::llama::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
+    }
+    let w = workload(&dir, &a)?;
+    let extra = [format!("--n={}", a.n), format!("--n-actions={}", a.n_actions), format!("--n-memory={}", a.n_memory)];
+    let torch = if a.torch { torch_baseline("bench_decoder_torch.py", &dir, &a, &extra)? } else { Vec::new() };
+    let cfg = w.decoder.config();
+    let shape = json!({"n": a.n, "layers": w.decoder.num_layers(), "hidden": cfg.hidden_size, "vocab": cfg.vocab_size});
+    let mut base = None;
+    for (name, params) in a.configs() {
+        let (med, injected) = time_config(&w, params, &a)?;
+        let base_s = *base.get_or_insert(med);
+        report(&a, name, med, base_s, injected, &torch, shape.clone());
+    }
+    Ok(())
+}

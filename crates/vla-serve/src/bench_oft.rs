@@ -1,0 +1,72 @@
+//! `vla-serve bench oft`: the full OpenVLA-OFT forward (pixels to un-normalized actions) at
+//! the bench size, UaOR off / entropy / all, plus cold start, beside the PyTorch reference.
+
+use std::time::Instant;
+
+use serde_json::json;
+use vla_models::image::RgbImage;
+use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
+use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
+use vla_models::synth::{self, Size};
+
+use crate::bench::{default_checkpoint, median, report, torch_baseline, BenchArgs};
+
+fn observation() -> anyhow::Result<Observation> {
+    let mut state = 7u64;
+    let mut image = || {
+        let data = (0..224 * 224 * 3)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (state >> 56) as u8
+            })
+            .collect();
+        RgbImage::new(224, 224, data)
+    };
+    Ok(Observation {
+        images: vec![image()?, image()?],
+        proprio: Some(vec![0.1, -0.2, 0.05, 0.3, 0.0, -0.1, 0.02, -0.02]),
+        instruction: "pick up the black bowl between the plate and the ramekin and place it on the plate".into(),
+    })
+}
+
+fn injected(pred: &vla_models::policies::Prediction) -> usize {
+    match &pred.trace {
+        Some(PolicyTrace::Single(t)) => t.layers.iter().filter(|l| l.injected).count(),
+        _ => 0,
+    }
+}
+
+pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
+    let dir = a.checkpoint.clone().unwrap_or_else(|| default_checkpoint("oft-bench"));
+    if !dir.join("config.json").exists() {
+        tracing::info!(dir = %dir.display(), "synthesizing the bench OpenVLA-OFT checkpoint");
+        synth::openvla_oft::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
+    }
+    let torch = if a.torch { torch_baseline("bench_oft_torch.py", &dir, a, &[])? } else { Vec::new() };
+    let obs = observation()?;
+    let t0 = Instant::now();
+    let policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), ..OftOptions::default() })?;
+    let load_s = t0.elapsed().as_secs_f64();
+    policy.predict(&[(obs.clone(), PredictOptions::default())])?;
+    let cold = t0.elapsed().as_secs_f64();
+    report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s}));
+    let mut base = None;
+    for (name, params) in a.configs() {
+        let trace = params.is_some();
+        let opts = PredictOptions { uaor: params, trace, ..PredictOptions::default() };
+        let mut times = Vec::new();
+        let mut inj = 0;
+        for i in 0..a.warmup + a.iters {
+            let t = Instant::now();
+            let pred = policy.predict(&[(obs.clone(), opts.clone())])?;
+            if i >= a.warmup {
+                times.push(t.elapsed().as_secs_f64());
+            }
+            inj = pred.first().map(injected).unwrap_or(0);
+        }
+        let med = median(times);
+        let base_s = *base.get_or_insert(med);
+        report(a, name, med, base_s, inj, &torch, json!({"layers": policy.info().num_layers}));
+    }
+    Ok(())
+}

@@ -1,0 +1,279 @@
+//! The serving config (TOML): listen addresses, models, limits, access. Unknown keys and
+//! bad values fail at start with the file, the key and the reason.
+
+use std::collections::HashSet;
+use std::net::SocketAddr;
+use std::path::Path;
+
+use serde::Deserialize;
+
+use crate::overrides::{describe_param_error, UaorOverrides};
+
+/// The checkpoint spec of the built-in demo policy (synthesized, random weights).
+pub const DEMO_CHECKPOINT: &str = "builtin:demo";
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    #[serde(default)]
+    pub server: ServerConfig,
+    #[serde(default)]
+    pub limits: Limits,
+    pub models: Vec<ModelConfig>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    pub rest_addr: SocketAddr,
+    pub grpc_addr: SocketAddr,
+    /// Bearer token required on REST and gRPC (health, readiness and metrics stay open).
+    pub auth_token: Option<String>,
+    /// Name of an environment variable holding the token (keeps it out of the file).
+    pub auth_token_env: Option<String>,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            rest_addr: SocketAddr::from(([127, 0, 0, 1], 8000)),
+            grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            auth_token: None,
+            auth_token_env: None,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Limits {
+    /// Largest REST body and gRPC message accepted.
+    pub max_request_bytes: usize,
+    /// Requests waiting per model before new ones get 429 / RESOURCE_EXHAUSTED.
+    pub queue_depth: usize,
+    pub max_batch: usize,
+    /// How long the batcher waits for batch-mates after the first request.
+    pub batch_wait_ms: u64,
+    /// Applied when the client sets none; 0 = no deadline.
+    pub default_deadline_ms: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self { max_request_bytes: 16 << 20, queue_depth: 64, max_batch: 8, batch_wait_ms: 2, default_deadline_ms: 30_000 }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+pub enum Family {
+    #[serde(rename = "openvla-oft")]
+    OpenvlaOft,
+    #[serde(rename = "pi0")]
+    Pi0,
+    #[serde(rename = "cogact")]
+    Cogact,
+    #[serde(rename = "llava-vla")]
+    LlavaVla,
+}
+
+impl Family {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Family::OpenvlaOft => "openvla-oft",
+            Family::Pi0 => "pi0",
+            Family::Cogact => "cogact",
+            Family::LlavaVla => "llava-vla",
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DtypeName {
+    #[default]
+    F32,
+    Bf16,
+    F16,
+}
+
+impl DtypeName {
+    pub fn dtype(self) -> candle_core::DType {
+        match self {
+            DtypeName::F32 => candle_core::DType::F32,
+            DtypeName::Bf16 => candle_core::DType::BF16,
+            DtypeName::F16 => candle_core::DType::F16,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub name: String,
+    /// Checked against the checkpoint's `config.json`; `None` = detect.
+    pub family: Option<Family>,
+    /// A directory, `hf://org/repo[@rev]`, or `builtin:demo`.
+    pub checkpoint: String,
+    #[serde(default)]
+    pub dtype: DtypeName,
+    /// `cpu`, `cuda`, `cuda:N`.
+    #[serde(default = "default_device")]
+    pub device: String,
+    pub unnorm_key: Option<String>,
+    pub center_crop: Option<bool>,
+    pub num_images: Option<usize>,
+    /// The model's default UaOR settings; absent = on with the spec defaults.
+    #[serde(default)]
+    pub uaor: UaorOverrides,
+}
+
+fn default_device() -> String {
+    "cpu".into()
+}
+
+/// A device a config may name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeviceName {
+    Cpu,
+    Cuda(usize),
+}
+
+pub fn parse_device(s: &str) -> Result<DeviceName, String> {
+    match s {
+        "cpu" => Ok(DeviceName::Cpu),
+        "cuda" => Ok(DeviceName::Cuda(0)),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(DeviceName::Cuda)
+            .ok_or_else(|| format!("`{other}` is not one of cpu, cuda, cuda:N")),
+    }
+}
+
+impl ModelConfig {
+    /// The model's default UaOR parameters (`None` = off).
+    pub fn default_uaor(&self) -> Result<Option<uaor::Params>, crate::error::ServeError> {
+        self.uaor.apply(Some(&uaor::Params::default()), None, None)
+    }
+}
+
+impl Config {
+    /// The zero-config setup: the demo policy on the default addresses.
+    pub fn demo() -> Self {
+        Self {
+            server: ServerConfig::default(),
+            limits: Limits::default(),
+            models: vec![ModelConfig {
+                name: "demo".into(),
+                family: Some(Family::OpenvlaOft),
+                checkpoint: DEMO_CHECKPOINT.into(),
+                dtype: DtypeName::F32,
+                device: default_device(),
+                unnorm_key: None,
+                center_crop: None,
+                num_images: Some(2),
+                uaor: UaorOverrides::default(),
+            }],
+        }
+    }
+
+    /// Reads and checks `path`; every error names the file and the key.
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Self::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let de = toml::de::Deserializer::parse(text).map_err(|e| e.to_string())?;
+        let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            let inner = e.into_inner();
+            let line = inner.span().map(|s| text.bytes().take(s.start).filter(|b| *b == b'\n').count() + 1);
+            let at = line.map(|l| format!(" (line {l})")).unwrap_or_default();
+            format!("key `{key}`{at}: {}", inner.message())
+        })?;
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    fn check(&self) -> Result<(), String> {
+        let l = &self.limits;
+        for (key, v) in [("limits.max_request_bytes", l.max_request_bytes), ("limits.queue_depth", l.queue_depth), ("limits.max_batch", l.max_batch)] {
+            if v == 0 {
+                return Err(format!("key `{key}`: must be at least 1"));
+            }
+        }
+        if self.models.is_empty() {
+            return Err("key `models`: at least one model is required".into());
+        }
+        let mut names = HashSet::new();
+        for (i, m) in self.models.iter().enumerate() {
+            let key = format!("models[{i}]");
+            if m.name.is_empty() || !names.insert(m.name.as_str()) {
+                return Err(format!("key `{key}.name`: `{}` is empty or not unique", m.name));
+            }
+            parse_device(&m.device).map_err(|e| format!("key `{key}.device`: {e}"))?;
+            if m.num_images == Some(0) {
+                return Err(format!("key `{key}.num_images`: must be at least 1"));
+            }
+            m.default_uaor().map_err(|e| format!("key `{}`", describe_param_error(&format!("{key}.uaor"), e)))?;
+        }
+        Ok(())
+    }
+
+    /// The bearer token, from the file or the environment variable it names.
+    pub fn auth_token(&self) -> anyhow::Result<Option<String>> {
+        if let Some(var) = &self.server.auth_token_env {
+            let token = std::env::var(var).map_err(|_| anyhow::anyhow!("server.auth_token_env: environment variable `{var}` is not set"))?;
+            return Ok(Some(token));
+        }
+        Ok(self.server.auth_token.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_shipped_config_parses() -> Result<(), String> {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let entries = std::fs::read_dir(&dir).map_err(|e| e.to_string())?;
+        let mut count = 0;
+        for entry in entries {
+            let path = entry.map_err(|e| e.to_string())?.path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).map_err(|e| e.to_string())?;
+            let cfg = Config::parse(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+            assert!(!cfg.models.is_empty());
+            count += 1;
+        }
+        assert!(count >= 9, "expected the demo and the paper configs, found {count}");
+        Ok(())
+    }
+
+    #[test]
+    fn unknown_keys_are_named() {
+        let e = Config::parse("[[models]]\nname='a'\ncheckpoint='x'\ngama=0.5\n").err().unwrap_or_default();
+        assert!(e.contains("models[0]") && e.contains("gama"), "{e}");
+        let e = Config::parse("[[models]]\nname='a'\ncheckpoint='x'\n[models.uaor]\ngamma=2.0\n").err().unwrap_or_default();
+        assert!(e.contains("models[0].uaor.gamma"), "{e}");
+        let e = Config::parse("[limits]\nmax_batch=0\n[[models]]\nname='a'\ncheckpoint='x'\n").err().unwrap_or_default();
+        assert!(e.contains("limits.max_batch"), "{e}");
+        let e = Config::parse("[[models]]\nname='a'\ncheckpoint='x'\ndevice='tpu'\n").err().unwrap_or_default();
+        assert!(e.contains("models[0].device"), "{e}");
+    }
+
+    #[test]
+    fn paper_settings_carry_their_gamma() -> Result<(), String> {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let text = std::fs::read_to_string(dir.join("oft-libero-object.toml")).map_err(|e| e.to_string())?;
+        let cfg = Config::parse(&text)?;
+        let p = cfg.models[0].default_uaor().map_err(|e| e.to_string())?.ok_or("uaor off")?;
+        assert_eq!((p.gamma, p.alpha), (0.80, 0.05));
+        assert_eq!(cfg.models[0].unnorm_key.as_deref(), Some("libero_object_no_noops"));
+        Ok(())
+    }
+}

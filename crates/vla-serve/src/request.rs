@@ -1,0 +1,195 @@
+//! One request decoder for every front end (REST, gRPC, `/act`): wire-neutral input in,
+//! a validated `Observation` and `PredictOptions` out, each error naming its field.
+
+use std::io::Cursor;
+
+use vla_models::image::RgbImage;
+use vla_models::policies::{Observation, PolicyInfo, PredictOptions};
+
+use crate::error::{ServeError, ServeResult};
+use crate::overrides::UaorOverrides;
+
+/// Longest instruction accepted, in bytes (prompts are a sentence).
+pub const MAX_INSTRUCTION_BYTES: usize = 4096;
+/// Largest image side accepted; bounds the decode allocation whatever the header claims.
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageFormat {
+    Png,
+    Jpeg,
+}
+
+/// An image as the client sent it.
+#[derive(Clone, Debug)]
+pub enum ImageInput {
+    /// `None` = detect from the bytes.
+    Encoded { format: Option<ImageFormat>, data: Vec<u8> },
+    Raw { data: Vec<u8>, height: usize, width: usize, channels: usize },
+}
+
+/// A predict request before validation.
+#[derive(Clone, Debug, Default)]
+pub struct RequestInput {
+    pub instruction: String,
+    pub images: Vec<ImageInput>,
+    /// Empty = none given.
+    pub proprio: Vec<f32>,
+    pub uaor: UaorOverrides,
+    pub trace: bool,
+    pub seed: Option<u64>,
+    pub center_crop: Option<bool>,
+}
+
+/// Decodes and checks `input` against the model's metadata.
+pub fn decode(input: RequestInput, info: &PolicyInfo) -> ServeResult<(Observation, PredictOptions)> {
+    check_instruction(&input.instruction)?;
+    let images = decode_images(&input.images, info)?;
+    let proprio = check_proprio(input.proprio, info)?;
+    let uaor = input.uaor.apply(info.default_uaor.as_ref(), input.seed, Some(info.num_layers))?;
+    let obs = Observation { images, proprio, instruction: input.instruction };
+    Ok((obs, PredictOptions { uaor, trace: input.trace, center_crop: input.center_crop, seed: input.seed }))
+}
+
+fn check_instruction(s: &str) -> ServeResult<()> {
+    if s.trim().is_empty() {
+        return Err(ServeError::invalid("instruction", "must not be empty"));
+    }
+    if s.len() > MAX_INSTRUCTION_BYTES {
+        return Err(ServeError::invalid("instruction", format!("{} bytes exceeds the limit of {MAX_INSTRUCTION_BYTES}", s.len())));
+    }
+    Ok(())
+}
+
+fn decode_images(images: &[ImageInput], info: &PolicyInfo) -> ServeResult<Vec<RgbImage>> {
+    let want = info.cameras.len();
+    if images.len() != want {
+        let msg = format!("expected {want} images ({}), got {}", info.cameras.join(", "), images.len());
+        return Err(ServeError::invalid("images", msg));
+    }
+    images.iter().enumerate().map(|(i, im)| decode_image(im, &format!("images[{i}]"))).collect()
+}
+
+pub fn decode_image(im: &ImageInput, field: &str) -> ServeResult<RgbImage> {
+    match im {
+        ImageInput::Encoded { format, data } => decode_encoded(data, *format, field),
+        ImageInput::Raw { data, height, width, channels } => decode_raw(data, *height, *width, *channels, field),
+    }
+}
+
+fn decode_encoded(data: &[u8], format: Option<ImageFormat>, field: &str) -> ServeResult<RgbImage> {
+    let bad = |e: image::ImageError| ServeError::invalid(field, format!("cannot decode image: {e}"));
+    let mut reader = image::ImageReader::new(Cursor::new(data));
+    match format {
+        Some(ImageFormat::Png) => reader.set_format(image::ImageFormat::Png),
+        Some(ImageFormat::Jpeg) => reader.set_format(image::ImageFormat::Jpeg),
+        None => reader = reader.with_guessed_format().map_err(|e| ServeError::invalid(field, format!("cannot read image: {e}")))?,
+    }
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    reader.limits(limits);
+    let rgb = reader.decode().map_err(bad)?.to_rgb8();
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    Ok(RgbImage::new(w, h, rgb.into_raw()).map_err(|e| ServeError::invalid(field, e.to_string()))?)
+}
+
+fn decode_raw(data: &[u8], height: usize, width: usize, channels: usize, field: &str) -> ServeResult<RgbImage> {
+    let side = MAX_IMAGE_SIDE as usize;
+    if height == 0 || width == 0 || height > side || width > side {
+        return Err(ServeError::invalid(format!("{field}.height"), format!("{height}x{width} must be 1..={side} on each side")));
+    }
+    if channels != 3 && channels != 1 {
+        return Err(ServeError::invalid(format!("{field}.channels"), format!("must be 3 (RGB) or 1 (gray), got {channels}")));
+    }
+    let want = height * width * channels;
+    if data.len() != want {
+        return Err(ServeError::invalid(format!("{field}.raw"), format!("{} bytes is not {height}x{width}x{channels} = {want}", data.len())));
+    }
+    let rgb = if channels == 3 { data.to_vec() } else { data.iter().flat_map(|&g| [g, g, g]).collect() };
+    RgbImage::new(width, height, rgb).map_err(|e| ServeError::invalid(field, e.to_string()))
+}
+
+fn check_proprio(p: Vec<f32>, info: &PolicyInfo) -> ServeResult<Option<Vec<f32>>> {
+    match info.proprio_dim {
+        None if p.is_empty() => Ok(None),
+        None => Err(ServeError::invalid("proprio", "this model takes no proprio")),
+        Some(d) if p.len() != d => Err(ServeError::invalid("proprio", format!("expected {d} values, got {}", p.len()))),
+        Some(_) => match p.iter().position(|v| !v.is_finite()) {
+            Some(i) => Err(ServeError::invalid(format!("proprio[{i}]"), "must be finite")),
+            None => Ok(Some(p)),
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info() -> PolicyInfo {
+        PolicyInfo {
+            family: "openvla-oft".into(),
+            cameras: vec!["primary".into(), "wrist".into()],
+            image_size: 224,
+            proprio_dim: Some(8),
+            action_dim: 7,
+            horizon: 8,
+            num_layers: 4,
+            default_uaor: Some(uaor::Params::default()),
+            action_low: vec![-1.0; 7],
+            action_high: vec![1.0; 7],
+        }
+    }
+
+    fn raw(h: usize, w: usize) -> ImageInput {
+        ImageInput::Raw { data: vec![7; h * w * 3], height: h, width: w, channels: 3 }
+    }
+
+    fn input() -> RequestInput {
+        RequestInput { instruction: "pick up the bowl".into(), images: vec![raw(4, 5), raw(4, 5)], proprio: vec![0.0; 8], ..Default::default() }
+    }
+
+    fn field(r: ServeResult<(Observation, PredictOptions)>) -> Option<String> {
+        r.err().and_then(|e| e.field)
+    }
+
+    #[test]
+    fn a_valid_request_decodes() -> ServeResult<()> {
+        let (obs, opts) = decode(input(), &info())?;
+        assert_eq!((obs.images.len(), obs.images[0].width, obs.images[0].height), (2, 5, 4));
+        assert_eq!(opts.uaor, Some(uaor::Params::default()));
+        Ok(())
+    }
+
+    #[test]
+    fn each_bad_part_names_its_field() {
+        let mut r = input();
+        r.images.pop();
+        assert_eq!(field(decode(r, &info())), Some("images".into()));
+        let mut r = input();
+        r.images[1] = ImageInput::Raw { data: vec![0; 10], height: 4, width: 5, channels: 3 };
+        assert_eq!(field(decode(r, &info())), Some("images[1].raw".into()));
+        let mut r = input();
+        r.images[0] = ImageInput::Encoded { format: Some(ImageFormat::Png), data: b"not a png".to_vec() };
+        assert_eq!(field(decode(r, &info())), Some("images[0]".into()));
+        let mut r = input();
+        r.proprio[3] = f32::NAN;
+        assert_eq!(field(decode(r, &info())), Some("proprio[3]".into()));
+        let mut r = input();
+        r.proprio.pop();
+        assert_eq!(field(decode(r, &info())), Some("proprio".into()));
+        let mut r = input();
+        r.instruction = " ".into();
+        assert_eq!(field(decode(r, &info())), Some("instruction".into()));
+        let mut r = input();
+        r.uaor.alpha = Some(-0.1);
+        assert_eq!(field(decode(r, &info())), Some("uaor.alpha".into()));
+    }
+
+    #[test]
+    fn gray_raw_images_become_rgb() -> ServeResult<()> {
+        let im = decode_image(&ImageInput::Raw { data: vec![1, 2], height: 1, width: 2, channels: 1 }, "images[0]")?;
+        assert_eq!(im.data, vec![1, 1, 1, 2, 2, 2]);
+        Ok(())
+    }
+}

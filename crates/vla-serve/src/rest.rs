@@ -1,0 +1,203 @@
+//! The REST front end (axum): `/v1/predict`, `/act`, models, health, readiness, metrics.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, Request, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use base64::Engine as _;
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+use crate::engine::ModelState;
+use crate::error::{Code, ServeError, ServeResult};
+use crate::overrides::UaorOverrides;
+use crate::request::{ImageFormat, ImageInput, RequestInput};
+use crate::service::{Answer, App};
+
+/// Client deadline header for REST (gRPC uses `grpc-timeout`).
+pub const DEADLINE_HEADER: &str = "x-deadline-ms";
+
+pub fn router(app: Arc<App>) -> Router {
+    let guarded = Router::new()
+        .route("/v1/predict", post(predict))
+        .route("/act", post(crate::compat::act))
+        .route("/v1/models", get(list_models))
+        .route("/v1/models/{name}", get(get_model))
+        .route_layer(middleware::from_fn_with_state(app.clone(), auth));
+    Router::new()
+        .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .merge(guarded)
+        .fallback(|| async { ServeError::new(Code::NotFound, "no such route") })
+        .with_state(app)
+}
+
+async fn auth(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {
+    let header = req.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    match app.authorize(header) {
+        Ok(()) => next.run(req).await,
+        Err(e) => e.into_response(),
+    }
+}
+
+/// The body, refused with 413 past the configured limit.
+pub async fn read_body(app: &App, headers: &HeaderMap, body: Body) -> ServeResult<Bytes> {
+    let limit = app.limits.max_request_bytes;
+    let too_large = || ServeError::new(Code::PayloadTooLarge, format!("request body exceeds {limit} bytes"));
+    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return Err(too_large());
+    }
+    axum::body::to_bytes(body, limit).await.map_err(|_| too_large())
+}
+
+/// JSON into `T`; errors name the offending field's path.
+pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ServeResult<T> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        let msg = inner.to_string();
+        let named = ["missing field `", "unknown field `"].iter().find_map(|p| msg.strip_prefix(p)?.split('`').next().map(str::to_string));
+        let field = match (path.as_str(), named) {
+            (".", Some(n)) => n,
+            // Unknown fields are already the path's last segment; missing ones are not.
+            (p, Some(n)) if p == n || p.ends_with(&format!(".{n}")) => p.to_string(),
+            (p, Some(n)) => format!("{p}.{n}"),
+            (".", None) => "body".into(),
+            (p, None) => p.to_string(),
+        };
+        ServeError::invalid(field, format!("invalid JSON: {msg}"))
+    })
+}
+
+pub fn client_deadline(headers: &HeaderMap) -> ServeResult<Option<Duration>> {
+    let Some(v) = headers.get(DEADLINE_HEADER) else { return Ok(None) };
+    let ms: u64 = v.to_str().ok().and_then(|s| s.trim().parse().ok()).ok_or_else(|| ServeError::invalid(DEADLINE_HEADER, "expected milliseconds"))?;
+    Ok(Some(Duration::from_millis(ms)))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ImageBody {
+    png: Option<String>,
+    jpeg: Option<String>,
+    raw: Option<String>,
+    height: Option<usize>,
+    width: Option<usize>,
+    channels: Option<usize>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PredictBody {
+    model: Option<String>,
+    instruction: String,
+    images: Vec<ImageBody>,
+    #[serde(default)]
+    proprio: Vec<f32>,
+    #[serde(default)]
+    uaor: UaorOverrides,
+    #[serde(default)]
+    trace: bool,
+    seed: Option<u64>,
+    center_crop: Option<bool>,
+}
+
+pub fn base64_field(s: &str, field: &str) -> ServeResult<Vec<u8>> {
+    base64::engine::general_purpose::STANDARD.decode(s.trim()).map_err(|e| ServeError::invalid(field, format!("invalid base64: {e}")))
+}
+
+impl ImageBody {
+    fn into_input(self, i: usize) -> ServeResult<ImageInput> {
+        let f = |k: &str| format!("images[{i}].{k}");
+        let need = |v: Option<usize>, k: &str| v.ok_or_else(|| ServeError::invalid(f(k), "required with `raw`"));
+        match (self.png, self.jpeg, self.raw) {
+            (Some(p), None, None) => Ok(ImageInput::Encoded { format: Some(ImageFormat::Png), data: base64_field(&p, &f("png"))? }),
+            (None, Some(j), None) => Ok(ImageInput::Encoded { format: Some(ImageFormat::Jpeg), data: base64_field(&j, &f("jpeg"))? }),
+            (None, None, Some(r)) => Ok(ImageInput::Raw {
+                data: base64_field(&r, &f("raw"))?,
+                height: need(self.height, "height")?,
+                width: need(self.width, "width")?,
+                channels: self.channels.unwrap_or(3),
+            }),
+            _ => Err(ServeError::invalid(format!("images[{i}]"), "give exactly one of `png`, `jpeg`, `raw`")),
+        }
+    }
+}
+
+impl PredictBody {
+    fn into_input(self) -> ServeResult<(Option<String>, RequestInput)> {
+        let images = self.images.into_iter().enumerate().map(|(i, im)| im.into_input(i)).collect::<ServeResult<Vec<_>>>()?;
+        let input = RequestInput {
+            instruction: self.instruction,
+            images,
+            proprio: self.proprio,
+            uaor: self.uaor,
+            trace: self.trace,
+            seed: self.seed,
+            center_crop: self.center_crop,
+        };
+        Ok((self.model, input))
+    }
+}
+
+fn answer_json(a: &Answer) -> Value {
+    let p = &a.prediction;
+    let t = &a.timing;
+    let mut body = json!({
+        "model": a.model,
+        "actions": p.actions,
+        "shape": [p.actions.len(), a.info.action_dim],
+        "timing_ms": {"queue": t.queue_ms, "preprocess": t.preprocess_ms, "model": t.model_ms, "total": t.total_ms},
+        "batch_size": t.batch_size,
+    });
+    if let Some(trace) = &p.trace {
+        body["trace"] = serde_json::to_value(trace).unwrap_or(Value::Null);
+    }
+    body
+}
+
+async fn predict(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Result<Json<Value>, ServeError> {
+    let bytes = read_body(&app, &headers, body).await?;
+    let (model, input) = parse_json::<PredictBody>(&bytes)?.into_input()?;
+    let answer = app.predict(model.as_deref(), input, client_deadline(&headers)?, "rest").await?;
+    Ok(Json(answer_json(&answer)))
+}
+
+fn state_json(name: &str, state: &ModelState) -> Value {
+    match state {
+        ModelState::Ready(info) => json!({"name": name, "state": "ready", "info": **info}),
+        ModelState::Loading { stage } => json!({"name": name, "state": "loading", "stage": stage}),
+        ModelState::Failed(msg) => json!({"name": name, "state": "failed", "error": msg}),
+    }
+}
+
+async fn list_models(State(app): State<Arc<App>>) -> Json<Value> {
+    let models: Vec<Value> = app.engine.models().iter().map(|m| state_json(&m.name, &m.state())).collect();
+    Json(json!({"models": models}))
+}
+
+async fn get_model(State(app): State<Arc<App>>, Path(name): Path<String>) -> Result<Json<Value>, ServeError> {
+    let m = app.engine.get(Some(&name))?;
+    Ok(Json(state_json(&m.name, &m.state())))
+}
+
+async fn readyz(State(app): State<Arc<App>>) -> (StatusCode, Json<Value>) {
+    let models: Vec<Value> = app.engine.models().iter().map(|m| state_json(&m.name, &m.state())).collect();
+    let ready = app.engine.all_ready();
+    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(json!({"ready": ready, "models": models})))
+}
+
+async fn metrics(State(app): State<Arc<App>>) -> impl IntoResponse {
+    let ready: Vec<(String, bool)> = app.engine.models().iter().map(|m| (m.name.clone(), matches!(m.state(), ModelState::Ready(_)))).collect();
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], app.metrics.render(&ready))
+}
