@@ -1,0 +1,114 @@
+//! The offline `vla-serve predict` contract, driven through the real binary on the
+//! official-layout fixture checkpoint and on a freshly synthesized one.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_vla-serve")
+}
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/openvla-oft")
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(bin()).args(args).output().expect("run vla-serve")
+}
+
+fn predict(extra: &[&str]) -> Output {
+    let tiny = fixtures().join("tiny");
+    let p = fixtures().join("obs0_primary.png");
+    let w = fixtures().join("obs0_wrist.png");
+    let mut args = vec![
+        "predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction",
+        "Pick up the black bowl between the plate and the ramekin and place it on the plate",
+        "--image", p.to_str().unwrap(), "--image", w.to_str().unwrap(),
+        "--proprio", "-0.052,0.241,1.187,3.121,-0.094,-0.083,0.0412,-0.0389", "--json", "--no-center-crop",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn json_of(out: &Output) -> Value {
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("stdout is one JSON object")
+}
+
+fn expected_case(name: &str) -> Value {
+    let exp: Value = serde_json::from_str(&std::fs::read_to_string(fixtures().join("expected.json")).unwrap()).unwrap();
+    exp["observations"][0]["cases"].as_array().unwrap().iter().find(|c| c["name"] == name).unwrap().clone()
+}
+
+fn max_rel(a: &Value, b: &Value) -> f64 {
+    let flat = |v: &Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect() };
+    let (a, b) = (flat(a), flat(b));
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f64, |m, v| m.max(v.abs()));
+    a.iter().zip(&b).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+#[test]
+fn contract_json_matches_the_reference_with_uaor_off_and_on() {
+    let off = json_of(&predict(&["--uaor", "off"]));
+    assert_eq!(off.as_object().unwrap().keys().collect::<Vec<_>>(), vec!["actions"], "no trace without --trace");
+    let actions = off["actions"].as_array().unwrap();
+    assert_eq!(actions.len(), 8);
+    assert!(actions.iter().all(|r| r.as_array().unwrap().len() == 7));
+    assert!(max_rel(&off["actions"], &expected_case("off")["actions"]) < 1e-4);
+
+    let on = json_of(&predict(&["--gamma", "0.5", "--alpha", "0.05", "--trigger", "entropy", "--trace"]));
+    let want = expected_case("entropy_g050_a005");
+    assert!(max_rel(&on["actions"], &want["actions"]) < 1e-4);
+    let layers = on["trace"]["layers"].as_array().unwrap();
+    assert_eq!(layers.len(), 4);
+    for (i, l) in layers.iter().enumerate() {
+        assert_eq!(l["layer"], i);
+        assert_eq!(l["injected"], want["injected"][i]);
+        assert!((l["entropy"].as_f64().unwrap() - want["entropy"][i].as_f64().unwrap()).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn bad_invocations_fail_with_a_message_naming_the_problem() {
+    // The image count is a runtime setting (1 to 3 cameras): none, or four, is an error.
+    let tiny = fixtures().join("tiny");
+    let img = fixtures().join("obs0_primary.png");
+    let (tiny, img) = (tiny.to_str().unwrap(), img.to_str().unwrap());
+    let none = run(&["predict", "--checkpoint", tiny, "--instruction", "x", "--proprio", "0,0,0,0,0,0,0,0", "--json"]);
+    let four = run(&["predict", "--checkpoint", tiny, "--instruction", "x", "--image", img, "--image", img, "--image", img,
+        "--image", img, "--proprio", "0,0,0,0,0,0,0,0", "--json"]);
+    for out in [none, four] {
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("image"), "{err}");
+    }
+    let gamma = predict(&["--gamma", "1.5"]);
+    assert!(!gamma.status.success());
+    assert!(String::from_utf8_lossy(&gamma.stderr).contains("gamma"));
+    let proprio = predict(&["--proprio", "1,2"]);
+    assert!(!proprio.status.success());
+}
+
+#[test]
+fn synthesized_checkpoint_predicts_in_the_official_layout() {
+    let dir = std::env::temp_dir().join(format!("vla-e2e-synth-{}", std::process::id()));
+    let out = run(&["synth", "openvla-oft", "--size", "tiny", "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["config.json", "model.safetensors.index.json", "model-00001-of-00002.safetensors", "dataset_statistics.json", "tokenizer.json"] {
+        assert!(Path::new(&dir).join(f).exists(), "missing {f}");
+    }
+    // A 256x256 image is resized to 224, the centre crop is on by default.
+    let big = dir.join("big.png");
+    image::RgbImage::from_fn(256, 256, |x, y| image::Rgb([x as u8, y as u8, 128])).save(&big).unwrap();
+    let b = big.to_str().unwrap();
+    let args = ["predict", "--checkpoint", dir.to_str().unwrap(), "--instruction", "open the drawer", "--image", b, "--image", b,
+        "--proprio", "0,0,0,0,0,0,0,0", "--trace", "--json"];
+    let first = json_of(&run(&args));
+    let again = json_of(&run(&args));
+    assert_eq!(first, again, "predict is deterministic");
+    assert!(first["actions"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap()).all(|v| v.as_f64().unwrap().is_finite()));
+    let _ = std::fs::remove_dir_all(&dir);
+}
