@@ -8,6 +8,7 @@ pub mod decoder;
 pub mod error;
 pub mod heads;
 pub mod image;
+pub mod nn;
 pub mod normalize;
 pub mod policies;
 pub mod projector;

@@ -2,7 +2,9 @@
 //! embedding space. Exact (erf) GELU between linears, as `nn.GELU()` computes.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::nn::linear;
 
 use crate::{Error, Result};
 

@@ -218,25 +218,7 @@ fn parallel_len(field: &str, len: usize, n: usize) -> Result<()> {
 
 /// Loads `name` under `vb` with an exact shape; errors name the full tensor path.
 fn tensor(vb: &VarBuilder, name: &str, shape: &[usize]) -> Result<Tensor> {
-    let full = match vb.prefix() {
-        p if p.is_empty() => name.to_string(),
-        p => format!("{p}.{name}"),
-    };
-    if !vb.contains_tensor(name) {
-        return Err(Error::MissingTensor {
-            name: full,
-            expected: shape.to_vec(),
-        });
-    }
-    let t = vb.get_unchecked_dtype(name, vb.dtype())?;
-    if t.dims() != shape {
-        return Err(Error::ShapeMismatch {
-            name: full,
-            expected: shape.to_vec(),
-            found: t.dims().to_vec(),
-        });
-    }
-    Ok(t)
+    crate::checkpoint::get_checked(vb, shape, name)
 }
 
 fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {

@@ -202,6 +202,17 @@ fn broken_checkpoints_and_bad_requests_give_clear_errors() -> Result<()> {
     let e = load_err(&d, opts());
     ensure!(e.contains("libero_goal_no_noops") && e.contains("libero_spatial_no_noops"), "{e}");
 
+    // A mis-shaped tensor: the error names it with the expected and found shapes.
+    let d = scratch("shape")?;
+    let shard = d.join("model-00002-of-00002.safetensors");
+    let mut tensors = candle_core::safetensors::load(&shard, &candle_core::Device::Cpu)?;
+    let name = "language_model.model.layers.1.mlp.up_proj.weight";
+    let t = tensors.get(name).context("fixture tensor")?.narrow(0, 0, 100)?;
+    tensors.insert(name.into(), t);
+    candle_core::safetensors::save(&tensors, &shard)?;
+    let e = load_err(&d, opts());
+    ensure!(e.contains(name) && e.contains("[128, 64]") && e.contains("[100, 64]"), "{e}");
+
     let policy = OpenVlaOft::load(&root().join("tiny"), opts())?;
     let o = &expected()?.observations[0];
     let mut one = observation(o)?;

@@ -1,7 +1,9 @@
 //! The building blocks of one decoder layer, on HF tensor names.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{linear_b, Linear, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::nn::linear_b;
 
 use super::config::{Activation, Arch, DecoderConfig};
 use crate::Result;
@@ -18,7 +20,7 @@ pub struct RmsNorm {
 impl RmsNorm {
     pub fn new(size: usize, eps: f64, arch: Arch, vb: VarBuilder) -> Result<Self> {
         let gemma = arch == Arch::Gemma;
-        let w = vb.get(size, "weight")?;
+        let w = crate::nn::get(&vb, &[size], "weight")?;
         let weight = if gemma { (w.to_dtype(DType::F32)? + 1.0)? } else { w };
         Ok(Self { weight, eps, gemma })
     }

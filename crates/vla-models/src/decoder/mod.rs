@@ -113,7 +113,7 @@ impl Decoder {
         let (d, v) = (cfg.hidden_size, cfg.vocab_size);
         let needs_embed = matches!(lm_head, LmHead::Tied) || vb.contains_tensor("embed_tokens.weight");
         let embed_tokens = if needs_embed {
-            Some(Embedding::new(vb.pp("embed_tokens").get((v, d), "weight")?, d))
+            Some(Embedding::new(crate::nn::get(&vb.pp("embed_tokens"), &[v, d], "weight")?, d))
         } else {
             None
         };
@@ -123,7 +123,7 @@ impl Decoder {
         let norm = RmsNorm::new(d, cfg.rms_norm_eps, cfg.arch()?, vb.pp("norm"))?;
         let lm_head = match lm_head {
             LmHead::Tied => embed_tokens.as_ref().map(|e| Linear::new(e.embeddings().clone(), None)),
-            LmHead::Separate(h) => Some(Linear::new(h.get((v, d), "weight")?, None)),
+            LmHead::Separate(h) => Some(Linear::new(crate::nn::get(&h, &[v, d], "weight")?, None)),
             LmHead::Absent => None,
         };
         Ok(Self {

@@ -4,7 +4,9 @@
 //! LayerNorm → Linear → A. LayerNorm eps is torch's default 1e-5.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{layer_norm, linear, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use candle_nn::{LayerNorm, Linear, VarBuilder};
+
+use crate::nn::{layer_norm, linear};
 
 use crate::{Error, Result};
 
@@ -28,7 +30,7 @@ pub struct MlpResNetHead {
 }
 
 fn ln(size: usize, vb: VarBuilder) -> Result<LayerNorm> {
-    Ok(layer_norm(size, LayerNormConfig { eps: LN_EPS, ..Default::default() }, vb)?)
+    layer_norm(size, LN_EPS, vb)
 }
 
 impl MlpResNetHead {

@@ -280,8 +280,17 @@ impl OpenVlaOft {
             .collect::<Result<Vec<_>>>()?;
         let flat: Vec<f32> = rows.concat();
         let t = Tensor::from_vec(flat, (batch.len(), stats.dim()), &self.opts.device)?.to_dtype(self.opts.dtype)?;
-        Ok(Some(proj.forward(&t)?.unsqueeze(1)?))
+        Ok(Some(per_sample(&t, |row| proj.forward(row))?.unsqueeze(1)?))
     }
+}
+
+/// Runs `f` on each sample `[1, ..]` of `x` and concatenates. For layers with few rows per
+/// sample (proprio projector, action head): gemm picks its kernel by the row count (gemv,
+/// small-matrix dot kernels, blocked gemm), so batching those rows would round a sample's
+/// answer differently from a solo run.
+fn per_sample(x: &Tensor, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    let rows = (0..x.dim(0)?).map(|b| f(&x.narrow(0, b, 1)?)).collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::cat(&rows, 0)?)
 }
 
 /// One sample's assembled LLM input and where its parts sit.
@@ -381,7 +390,7 @@ impl OpenVlaOft {
             .enumerate()
             .map(|(b, s)| Ok(out.hidden.get(b)?.narrow(0, s.len - n - 2, n)?))
             .collect::<Result<Vec<_>>>()?;
-        let normalized = self.head.forward(&Tensor::stack(&states, 0)?)?;
+        let normalized = per_sample(&Tensor::stack(&states, 0)?, |s| self.head.forward(s))?;
         Ok((normalized, controller.traces()))
     }
 }
