@@ -13,6 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
+/// SigLIP on Hugging Face tensor names (LLaVA's tower).
+pub mod siglip_hf;
+
 /// timm's LayerNorm eps for these ViTs (`partial(nn.LayerNorm, eps=1e-6)`).
 const LN_EPS: f32 = 1e-6;
 

@@ -155,6 +155,22 @@ fn a_perturbed_reference_fails() -> Result<()> {
     Ok(())
 }
 
+#[test]
+fn the_libero_gripper_transform_is_opt_in() -> Result<()> {
+    use vla_models::policies::openvla_oft::libero_gripper;
+    assert_eq!((libero_gripper(0.9), libero_gripper(0.1), libero_gripper(0.5)), (-1.0, 1.0, 0.0));
+    let exp = expected()?;
+    let o = &exp.observations[0];
+    let off = &o.cases[0];
+    let opts = OftOptions { libero_gripper: true, ..options(EntropyPositions::Placeholders) };
+    let policy = OpenVlaOft::load(&root().join("tiny"), opts)?;
+    let pred = policy.predict(&[(observation(o)?, request(off))])?;
+    for (got, want) in pred[0].actions.iter().zip(&off.actions) {
+        ensure!(got[6] == libero_gripper(want[6]) && (got[0] - want[0]).abs() < 1e-6);
+    }
+    Ok(())
+}
+
 /// A scratch copy of the fixture checkpoint to break in one way.
 fn scratch(name: &str) -> Result<PathBuf> {
     let dir = std::env::temp_dir().join(format!("vla-oft-{name}-{}", std::process::id()));

@@ -15,6 +15,8 @@ pub struct LoadChoices {
     pub num_images: Option<usize>,
     pub center_crop: Option<bool>,
     pub default_uaor: Option<uaor::Params>,
+    /// OpenVLA-OFT: apply LIBERO's gripper convention to the last action dimension.
+    pub libero_gripper: bool,
 }
 
 fn model_type(dir: &Path) -> anyhow::Result<String> {
@@ -35,6 +37,7 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
                 num_images: choices.num_images.unwrap_or(d.num_images),
                 center_crop: choices.center_crop.unwrap_or(d.center_crop),
                 default_uaor: choices.default_uaor.clone(),
+                libero_gripper: choices.libero_gripper,
                 ..d
             };
             Ok(Box::new(OpenVlaOft::load(&dir, opts).with_context(|| format!("loading OpenVLA-OFT from {}", dir.display()))?))

@@ -27,6 +27,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         num_images: cfg.num_images,
         center_crop: cfg.center_crop,
         default_uaor: cfg.default_uaor()?,
+        libero_gripper: false,
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
     let policy = load_policy(spec, &choices)?;

@@ -40,6 +40,9 @@ pub struct PredictArgs {
     pub(crate) seed: Option<u64>,
     #[arg(long)]
     pub(crate) no_center_crop: bool,
+    /// Apply LIBERO's gripper convention (binarize, -1 open / +1 close) to the last dim.
+    #[arg(long)]
+    pub(crate) libero_gripper: bool,
     #[arg(long)]
     pub(crate) unnorm_key: Option<String>,
     #[arg(long, value_enum, default_value = "f32")]
@@ -95,6 +98,7 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         num_images: Some(a.images.len()).filter(|n| *n > 0),
         center_crop: None,
         default_uaor: None,
+        libero_gripper: a.libero_gripper,
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;
     let policy = load_policy(checkpoint, &choices)?;

@@ -1,6 +1,7 @@
 //! Policies: one file per model family, each composing the shared modules with its own
 //! sequence assembly, all behind one [`Policy`] trait.
 
+pub mod llava_vla;
 pub mod openvla_oft;
 
 use serde::{Deserialize, Serialize};

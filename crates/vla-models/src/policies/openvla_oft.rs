@@ -48,6 +48,8 @@ pub struct OftOptions {
     /// Actions per chunk; `None` = the platform table (LIBERO 8, ALOHA 25, Bridge 5).
     pub chunk: Option<usize>,
     pub default_uaor: Option<uaor::Params>,
+    /// LIBERO's client-side gripper convention: `g ← -sign(2g - 1)` (off: as upstream's server).
+    pub libero_gripper: bool,
 }
 
 impl Default for OftOptions {
@@ -61,6 +63,7 @@ impl Default for OftOptions {
             entropy_positions: EntropyPositions::Placeholders,
             chunk: None,
             default_uaor: None,
+            libero_gripper: false,
         }
     }
 }
@@ -105,6 +108,13 @@ pub struct OpenVlaOft {
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.into(), source })?;
     serde_json::from_str(&text).map_err(|source| Error::Json { path: path.into(), source })
+}
+
+/// LIBERO's gripper post-processing (spec §11): binarize to ±1, then flip the sign
+/// (-1 open, +1 close). `sign(0) = 0` as numpy's.
+pub fn libero_gripper(g: f64) -> f64 {
+    let x = 2.0 * g - 1.0;
+    -(if x > 0.0 { 1.0 } else if x < 0.0 { -1.0 } else { 0.0 })
 }
 
 /// Actions per chunk for the platforms OFT was trained on.
@@ -357,7 +367,10 @@ impl OpenVlaOft {
 
     fn unnormalize(&self, normalized: &Tensor) -> Result<Vec<Vec<f64>>> {
         let rows = normalized.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        let actions = rows.iter().map(|r| unnormalize_bounds_q01_q99(r, &self.action_stats)).collect::<Result<Vec<_>>>()?;
+        let mut actions = rows.iter().map(|r| unnormalize_bounds_q01_q99(r, &self.action_stats)).collect::<Result<Vec<_>>>()?;
+        if self.opts.libero_gripper {
+            actions.iter_mut().filter_map(|a| a.last_mut()).for_each(|g| *g = libero_gripper(*g));
+        }
         if actions.iter().flatten().any(|v| !v.is_finite()) {
             return Err(Error::Config("the model produced a non-finite action; nothing is sent".into()));
         }
