@@ -231,6 +231,21 @@ def find_one(ckpt_dir: str, pattern: str) -> str | None:
     return hits[0] if hits else None
 
 
+def load_module(make, state: dict, dtype: torch.dtype) -> nn.Module:
+    """`make()` built on the meta device (no random init, as from_pretrained does), the tensors of `state`
+    assigned (strict: every key, no extra), then cast to `dtype`, in eval mode. Non-persistent buffers (not in
+    a state dict) stay on meta: the caller rebuilds them (checked by `assert_materialized`)."""
+    with torch.device("meta"):
+        m = make()
+    m.load_state_dict(state, strict=True, assign=True)
+    return m.to(dtype).eval()
+
+
+def assert_materialized(m: nn.Module):
+    meta = [n for n, t in [*m.named_parameters(), *m.named_buffers()] if t.is_meta]
+    assert not meta, f"tensors left on the meta device: {meta}"
+
+
 def token_id(tok, token: str) -> int:
     i = tok.convert_tokens_to_ids(token)
     assert i is not None and i != tok.unk_token_id or token == "<unk>", f"token {token!r} not in the tokenizer"
@@ -248,8 +263,8 @@ class OpenVLAOFTRef:
         attn: str = "eager",
         dtype: torch.dtype = torch.float32,
     ):
-        """`dtype` is the compute dtype: the weights (whatever their stored dtype, e.g. bf16) are loaded into
-        f32 modules, then every module is cast to `dtype`. Proprio normalization and un-normalization stay
+        """`dtype` is the compute dtype: the weights (whatever their stored dtype, e.g. bf16) are assigned to
+        modules built without random init, then cast to `dtype`. Proprio normalization and un-normalization stay
         in float64 / numpy as upstream; the head's output is read back as f32."""
         from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
 
@@ -286,9 +301,9 @@ class OpenVLAOFTRef:
             args = dict(margs[i]) if margs else {"img_size": cfg["image_sizes"][i]}
             if overrides[i] is not None:
                 args["act_layer"] = overrides[i]
-            vit = build_timm(mid, args).float().eval()
             vsd = OrderedDict((k.replace(".scale_factor", ".gamma"), v) for k, v in sub_state(sd, prefix).items())
-            vit.load_state_dict(vsd, strict=True)
+            vit = load_module(lambda: build_timm(mid, args), vsd, dtype)
+            assert_materialized(vit)
             for blk in vit.blocks:  # Prismatic: exact erf GELU (timm_override_act_layers null)
                 act = blk.mlp.act
                 assert isinstance(act, nn.GELU) and act.approximate == "none" or overrides[i] is not None, act
@@ -303,16 +318,20 @@ class OpenVLAOFTRef:
         tc.pop("model_type", None)
         lcfg = LlamaConfig(**tc)
         lcfg._attn_implementation = attn
-        self.llm = LlamaForCausalLM(lcfg).float().eval()
-        lsd = sub_state(sd, "language_model.")
-        self.llm.load_state_dict(lsd, strict=True)
+        self.llm = load_module(lambda: LlamaForCausalLM(lcfg), sub_state(sd, "language_model."), dtype)
+        # RoPE inv_freq is a non-persistent buffer: rebuilt on the CPU in f32 (RefDecoder computes cos/sin in
+        # f32 from it, then casts, as HF does)
+        self.llm.model.rotary_emb = type(self.llm.model.rotary_emb)(config=lcfg)
+        assert_materialized(self.llm)
         self.dec = RefDecoder(self.llm)
+        assert self.dec.inv_freq.dtype == torch.float32
         self.d = lcfg.hidden_size
 
         # --- projector
         p = sub_state(sd, "projector.")
-        self.projector = FusedProjector(self.vision_dim, self.d, hidden=p["fc1.weight"].shape[0]).eval()
-        self.projector.load_state_dict(p, strict=True)
+        self.projector = load_module(
+            lambda: FusedProjector(self.vision_dim, self.d, hidden=p["fc1.weight"].shape[0]), p, dtype
+        )
         used = {k for k in sd if k.startswith(("vision_backbone.", "language_model.", "projector."))}
         assert used == set(sd), set(sd) - used
 
@@ -320,22 +339,13 @@ class OpenVLAOFTRef:
         ah_path = find_head_file(ckpt_dir, "action_head")
         assert ah_path is not None, f"no action_head--*_checkpoint.{{pt,safetensors}} in {ckpt_dir}"
         ah = load_pt_state_dict(ah_path)
-        self.action_head = L1RegressionActionHead(self.d, ah["model.fc1.weight"].shape[0]).eval()
-        self.action_head.load_state_dict(ah, strict=True)
+        ah_hidden = ah["model.fc1.weight"].shape[0]
+        self.action_head = load_module(lambda: L1RegressionActionHead(self.d, ah_hidden), ah, dtype)
         pp_path = find_head_file(ckpt_dir, "proprio_projector")
         self.proprio_projector = None
         if pp_path is not None:
             pp = load_pt_state_dict(pp_path)
-            self.proprio_projector = ProprioProjector(self.d, pp["fc1.weight"].shape[1]).eval()
-            self.proprio_projector.load_state_dict(pp, strict=True)
-
-        # --- compute dtype (no-op for the default f32)
-        if dtype != torch.float32:
-            for mod in [*self.vits, self.llm, self.projector, self.action_head, self.proprio_projector]:
-                if mod is not None:
-                    mod.to(dtype)
-            # RefDecoder kept the f32 RoPE inv_freq it was built with (HF computes cos/sin in f32, then casts)
-            assert self.dec.inv_freq.dtype == torch.float32
+            self.proprio_projector = load_module(lambda: ProprioProjector(self.d, pp["fc1.weight"].shape[1]), pp, dtype)
 
         # --- tokenizer: ids looked up, never hard-coded
         self.tokenizer = PreTrainedTokenizerFast(tokenizer_file=os.path.join(ckpt_dir, "tokenizer.json"))
@@ -423,7 +433,7 @@ class OpenVLAOFTRef:
         lens_mode: str = "actions",
     ):
         """`lens_mode` (UaOR only): "actions" projects just the entropy rows through the LM head; "full" is the
-        author's way (every position, then select the rows) -- same entropies, more work."""
+        author's way (every position, then select the rows) -- the same entropies up to rounding, more work."""
         inp = self.build_inputs(images, proprio, instruction)
         x, L = inp["inputs_embeds"], inp["L"]
         kind = "causal" if causal else "bidirectional"  # causal only to show that it is wrong

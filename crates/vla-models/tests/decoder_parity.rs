@@ -184,6 +184,19 @@ fn a_perturbed_reference_fails_parity() -> Result<()> {
     let noisy = (embeds + 1e-2)?;
     let off = m.fixture.cases.iter().find(|c| c.name == "causal_off").context("causal_off")?;
     ensure!(check_case(&m, off, &run_case(&m, off, &noisy)?, TOL).is_err(), "perturbed input passed");
+    // A perturbed weight (one layer's down_proj, +1e-3) breaks parity too.
+    let dir = fixture_dir("llama");
+    let mut weights = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)?;
+    let name = "model.layers.2.mlp.down_proj.weight";
+    let w = (weights.get(name).context("weight")? + 1e-3)?;
+    weights.insert(name.into(), w);
+    let cfg = DecoderConfig::from_json(&std::fs::read_to_string(dir.join("config.json"))?)?;
+    let bent = Model {
+        decoder: Decoder::load_causal_lm(&cfg, VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu))?,
+        fixture: serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json"))?)?,
+        tensors: m.tensors.clone(),
+    };
+    ensure!(check_case(&bent, off, &run_case(&bent, off, embeds)?, TOL).is_err(), "perturbed weight passed");
     let case = m.fixture.cases.iter().find(|c| c.name == "causal_entropy_g050_a030").context("case")?;
     let mut never = Case { name: case.name.clone(), mask: MaskSpec { kind: case.mask.kind.clone(), block_ids: case.mask.block_ids.clone() }, uaor: case.uaor.clone(), expected: None };
     if let Some(p) = never.uaor.as_mut() {
