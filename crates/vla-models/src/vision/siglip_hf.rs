@@ -53,8 +53,9 @@ impl SiglipVisionConfig {
     #[allow(clippy::manual_is_multiple_of)]
     pub fn validate(&self) -> Result<()> {
         let (d, h, p) = (self.hidden_size, self.num_attention_heads, self.patch_size);
-        if h == 0 || d % h != 0 || p == 0 || self.image_size % p != 0 {
-            return Err(Error::Config(format!("siglip: hidden {d} / heads {h}, image {} / patch {p} must divide", self.image_size)));
+        // The patch conv floors (384 / 14 → 27), so the image size need not divide.
+        if h == 0 || d % h != 0 || p == 0 || self.image_size < p {
+            return Err(Error::Config(format!("siglip: hidden {d} must divide by heads {h}; patch {p} must fit image {}", self.image_size)));
         }
         gelu_tanh(&self.hidden_act).map(|_| ())
     }

@@ -1,0 +1,543 @@
+//! LLaVA-VLA (0.5B, CALVIN): static + gripper cameras on one 334×334 canvas → SigLIP (last
+//! layer deleted, no post-norm) → `mlp2x_gelu` projector (+ `image_newline`) spliced into a
+//! Qwen2 chat prompt with 15 proprio bin tokens; greedy decoding of 5 × 7 action-bin tokens
+//! with a KV cache. UaOR runs at every decoding step: Action Entropy on the forward's last
+//! position, memory = the visual tokens + the proprio tokens' input embeddings.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::Deserialize;
+use serde_json::Value;
+use uaor::{Controller, SampleRequest, Trace};
+
+use super::{Observation, Policy, PolicyInfo, PolicyTrace, Prediction, PredictOptions};
+use crate::checkpoint::{load_tokenizer, Tokenizer, Weights};
+use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, KvCache, LmHead, Uaor, UaorSample};
+use crate::image::RgbImage;
+use crate::projector::GeluMlp;
+use crate::vision::siglip_hf::{SiglipHf, SiglipVisionConfig};
+use crate::vision::{pixels_from_rgb8, PixelNorm};
+use crate::{Error, Result};
+
+pub const SYSTEM_PROMPT: &str = "A chat between a curious human and an artificial intelligence robot. \
+The robot provides actions to follow out the user's instructions.";
+pub const HORIZON: usize = 5;
+pub const ACTION_DIM: usize = 7;
+pub const PROPRIO_DIM: usize = 15;
+/// 5 steps × 7 dims, step-major.
+pub const NUM_ACTION_TOKENS: usize = HORIZON * ACTION_DIM;
+const NUM_BINS: usize = 256;
+/// Each camera's slot on the canvas (W × H); static on top, gripper below.
+const CAMERA_W: usize = 334;
+const CAMERA_H: usize = 167;
+const CAMERAS: [&str; 2] = ["static", "gripper"];
+const STATS_FILE: &str = "statistics.yaml";
+
+/// Serving-side choices the checkpoint does not record.
+#[derive(Clone, Debug)]
+pub struct LlavaOptions {
+    pub dtype: DType,
+    pub device: Device,
+    /// CALVIN `statistics.yaml` (default: `<checkpoint>/statistics.yaml`).
+    pub statistics: Option<PathBuf>,
+    /// Whether `image_newline` is part of the UaOR memory (spec open question; default yes).
+    pub newline_in_memory: bool,
+    pub default_uaor: Option<uaor::Params>,
+}
+
+impl Default for LlavaOptions {
+    fn default() -> Self {
+        Self { dtype: DType::BF16, device: Device::Cpu, statistics: None, newline_in_memory: true, default_uaor: None }
+    }
+}
+
+/// The LLaVA fields of `config.json` that change inference.
+#[derive(Clone, Debug, Deserialize)]
+pub struct LlavaConfig {
+    pub model_type: String,
+    #[serde(default = "default_aspect")]
+    pub image_aspect_ratio: String,
+    #[serde(default = "default_merge")]
+    pub mm_patch_merge_type: String,
+    #[serde(default = "default_projector")]
+    pub mm_projector_type: String,
+    pub mm_vision_tower: String,
+    /// Size extension for small checkpoints (checkpoint-extensions.md).
+    #[serde(default)]
+    pub mm_vision_tower_config: Option<SiglipVisionConfig>,
+}
+
+fn default_aspect() -> String {
+    "square".into()
+}
+fn default_merge() -> String {
+    "flat".into()
+}
+fn default_projector() -> String {
+    "linear".into()
+}
+
+impl LlavaConfig {
+    /// Refuses the settings this port does not implement, naming them.
+    fn check(&self) -> Result<()> {
+        if self.model_type != "llava_qwen" {
+            return Err(Error::Config(format!("model_type `{}` is not `llava_qwen`", self.model_type)));
+        }
+        // "pad" squares the image with the mean colour: a no-op on the square canvas.
+        if !matches!(self.image_aspect_ratio.as_str(), "square" | "pad") {
+            return Err(Error::Config(format!("image_aspect_ratio `{}` is not supported (square, pad)", self.image_aspect_ratio)));
+        }
+        if self.mm_projector_type != "mlp2x_gelu" {
+            return Err(Error::Config(format!("mm_projector_type `{}` is not supported (mlp2x_gelu)", self.mm_projector_type)));
+        }
+        self.appends_newline().map(|_| ())
+    }
+
+    /// LLaVA-NeXT appends `image_newline` to a single image's tokens only under `*unpad`.
+    fn appends_newline(&self) -> Result<bool> {
+        match self.mm_patch_merge_type.as_str() {
+            "flat" | "spatial" => Ok(false),
+            "spatial_unpad" => Ok(true),
+            other => Err(Error::Config(format!("mm_patch_merge_type `{other}` is not supported (flat, spatial, spatial_unpad)"))),
+        }
+    }
+
+    fn tower(&self) -> Result<SiglipVisionConfig> {
+        match &self.mm_vision_tower_config {
+            Some(c) => Ok(c.clone()),
+            None => SiglipVisionConfig::from_id(&self.mm_vision_tower),
+        }
+    }
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.into(), source })?;
+    serde_json::from_str(&text).map_err(|source| Error::Json { path: path.into(), source })
+}
+
+/// The Qwen2 fields live at the top level of a `llava_qwen` config.
+fn decoder_config(raw: &Value) -> Result<DecoderConfig> {
+    let mut v = raw.clone();
+    v["model_type"] = Value::from("qwen2");
+    serde_json::from_value(v).map_err(|e| Error::Config(format!("llava_qwen language fields: {e}")))
+}
+
+/// CALVIN `robot_obs` normalization: the first entry's mean and std.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RobotObsStats {
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+impl RobotObsStats {
+    /// Reads `robot_obs[0].mean/std` from CALVIN's `statistics.yaml` (flow lists, as CALVIN writes them).
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.into(), source })?;
+        let bad = |m: &str| Error::Checkpoint { path: path.into(), message: m.into() };
+        let block = top_level_block(&text, "robot_obs").ok_or_else(|| bad("no `robot_obs` entry"))?;
+        // Only the first list item (`robot_obs[0]`).
+        let first = block.split("\n  -").next().unwrap_or(block);
+        let mean = flow_list(first, "mean").ok_or_else(|| bad("robot_obs[0] has no `mean: [..]`"))?;
+        let std = flow_list(first, "std").ok_or_else(|| bad("robot_obs[0] has no `std: [..]`"))?;
+        if mean.len() != PROPRIO_DIM || std.len() != PROPRIO_DIM {
+            return Err(bad(&format!("robot_obs mean/std need {PROPRIO_DIM} values, found {}/{}", mean.len(), std.len())));
+        }
+        Ok(Self { mean, std })
+    }
+}
+
+/// The text of a top-level YAML key's value (up to the next top-level key).
+fn top_level_block<'a>(text: &'a str, key: &str) -> Option<&'a str> {
+    let start = text.lines().position(|l| l.trim_end() == format!("{key}:"))?;
+    let offset: usize = text.lines().take(start + 1).map(|l| l.len() + 1).sum();
+    let rest = text.get(offset.min(text.len())..)?;
+    let end = rest.lines().position(|l| !l.is_empty() && !l.starts_with([' ', '-'])).map(|n| rest.lines().take(n).map(|l| l.len() + 1).sum());
+    Some(&rest[..end.unwrap_or(rest.len()).min(rest.len())])
+}
+
+/// `key: [a, b, ...]` inside `block` (the list may span lines).
+fn flow_list(block: &str, key: &str) -> Option<Vec<f64>> {
+    let at = block.find(&format!("{key}:"))?;
+    let open = at + block[at..].find('[')?;
+    let close = open + block[open..].find(']')?;
+    block[open + 1..close].split(',').map(|s| s.trim().parse().ok()).collect()
+}
+
+/// OpenVLA-style action tokenizer on the last 256 ids of the base vocabulary `vocab`.
+#[derive(Clone, Debug)]
+pub struct BinTokenizer {
+    vocab: i64,
+    edges: Vec<f64>,
+    centers: Vec<f64>,
+}
+
+impl BinTokenizer {
+    pub fn new(vocab: usize) -> Result<Self> {
+        if vocab < NUM_BINS {
+            return Err(Error::Config(format!("tokenizer vocabulary {vocab} is smaller than the {NUM_BINS} bins")));
+        }
+        // numpy's linspace(-1, 1, 256): i * step + start, the last edge exactly 1.
+        let step = 2.0 / (NUM_BINS - 1) as f64;
+        let mut edges: Vec<f64> = (0..NUM_BINS).map(|i| i as f64 * step - 1.0).collect();
+        edges[NUM_BINS - 1] = 1.0;
+        let centers = edges.windows(2).map(|w| (w[0] + w[1]) / 2.0).collect();
+        Ok(Self { vocab: vocab as i64, edges, centers })
+    }
+
+    /// `V - k`, `k` = the number of edges ≤ clip(v) (numpy `digitize`, 1..=256).
+    pub fn encode(&self, v: f64) -> u32 {
+        let v = v.clamp(-1.0, 1.0);
+        let k = self.edges.partition_point(|&e| e <= v) as i64;
+        (self.vocab - k) as u32
+    }
+
+    /// The bin centre of `id`; ids outside the bins clip to the first or last centre.
+    pub fn decode(&self, id: u32) -> f64 {
+        let idx = (self.vocab - id as i64 - 1).clamp(0, self.centers.len() as i64 - 1);
+        self.centers[idx as usize]
+    }
+}
+
+/// PIL's resampling filters.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PilFilter {
+    Lanczos,
+    Bicubic,
+}
+
+/// PIL's 8-bit fixed point (`PRECISION_BITS = 32 - 8 - 2`).
+const PRECISION_BITS: u32 = 22;
+
+impl PilFilter {
+    fn support(self) -> f64 {
+        match self {
+            Self::Lanczos => 3.0,
+            Self::Bicubic => 2.0,
+        }
+    }
+
+    fn eval(self, x: f64) -> f64 {
+        let sinc = |x: f64| if x == 0.0 { 1.0 } else { (x * std::f64::consts::PI).sin() / (x * std::f64::consts::PI) };
+        match self {
+            Self::Lanczos if (-3.0..3.0).contains(&x) => sinc(x) * sinc(x / 3.0),
+            Self::Lanczos => 0.0,
+            Self::Bicubic => {
+                let (a, x) = (-0.5, x.abs());
+                if x < 1.0 {
+                    ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
+                } else if x < 2.0 {
+                    (((x - 5.0) * x + 8.0) * x - 4.0) * a
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+}
+
+/// Per output index: first input index and fixed-point weights (PIL `precompute_coeffs` +
+/// `normalize_coeffs_8bpc`).
+fn pil_coeffs(input: usize, output: usize, f: PilFilter) -> Vec<(usize, Vec<i64>)> {
+    let scale = input as f64 / output as f64;
+    let filterscale = scale.max(1.0);
+    let support = f.support() * filterscale;
+    // PIL multiplies by the reciprocal; dividing rounds differently.
+    let ss = 1.0 / filterscale;
+    (0..output)
+        .map(|xx| {
+            let center = (xx as f64 + 0.5) * scale;
+            // C's (int) truncates toward zero.
+            let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+            let xmax = ((center + support + 0.5) as i64).min(input as i64).max(xmin as i64) as usize;
+            let w: Vec<f64> = (xmin..xmax).map(|x| f.eval((x as f64 - center + 0.5) * ss)).collect();
+            let ww: f64 = w.iter().sum();
+            let one = (1u64 << PRECISION_BITS) as f64;
+            let fixed = w
+                .iter()
+                .map(|&v| {
+                    let v = if ww != 0.0 { v / ww } else { v };
+                    if v < 0.0 { (-0.5 + v * one) as i64 } else { (0.5 + v * one) as i64 }
+                })
+                .collect();
+            (xmin, fixed)
+        })
+        .collect()
+}
+
+/// One separable pass over `lines` lines of `len` pixels; `at(line, i)` is the byte offset.
+fn pil_pass(src: &[u8], lines: usize, taps: &[(usize, Vec<i64>)], at: impl Fn(usize, usize) -> usize, out_at: impl Fn(usize, usize) -> usize, out: &mut [u8]) {
+    for line in 0..lines {
+        for (o, (lo, ks)) in taps.iter().enumerate() {
+            for c in 0..3 {
+                let acc = ks.iter().enumerate().fold(1i64 << (PRECISION_BITS - 1), |s, (k, w)| s + src[at(line, lo + k) + c] as i64 * w);
+                out[out_at(line, o) + c] = (acc >> PRECISION_BITS).clamp(0, 255) as u8;
+            }
+        }
+    }
+}
+
+/// `Image.resize((w, h), filter)` on RGB, bit-exact with PIL 13: two separable passes, each
+/// rounded to u8. PIL runs the vertical pass first when the width grows and the height
+/// shrinks (measured against PIL; the order changes the rounding), else horizontal first.
+pub fn pil_resize(img: &RgbImage, w: usize, h: usize, f: PilFilter) -> RgbImage {
+    if w > img.width && h < img.height {
+        let tall = pil_vertical(img, h, f);
+        pil_horizontal(&tall, w, f)
+    } else {
+        let wide = pil_horizontal(img, w, f);
+        pil_vertical(&wide, h, f)
+    }
+}
+
+fn pil_horizontal(img: &RgbImage, w: usize, f: PilFilter) -> RgbImage {
+    let (iw, ih) = (img.width, img.height);
+    if w == iw {
+        return img.clone();
+    }
+    let mut out = vec![0u8; w * ih * 3];
+    pil_pass(&img.data, ih, &pil_coeffs(iw, w, f), |y, x| (y * iw + x) * 3, |y, x| (y * w + x) * 3, &mut out);
+    RgbImage { width: w, height: ih, data: out }
+}
+
+fn pil_vertical(img: &RgbImage, h: usize, f: PilFilter) -> RgbImage {
+    let (iw, ih) = (img.width, img.height);
+    if h == ih {
+        return img.clone();
+    }
+    let mut out = vec![0u8; iw * h * 3];
+    pil_pass(&img.data, iw, &pil_coeffs(ih, h, f), |x, y| (y * iw + x) * 3, |x, y| (y * iw + x) * 3, &mut out);
+    RgbImage { width: iw, height: h, data: out }
+}
+
+/// Static (rows 0..167) over gripper (rows 167..334), each Lanczos-resized to 334×167.
+pub fn composite(static_img: &RgbImage, gripper: &RgbImage) -> RgbImage {
+    let top = pil_resize(static_img, CAMERA_W, CAMERA_H, PilFilter::Lanczos);
+    let bottom = pil_resize(gripper, CAMERA_W, CAMERA_H, PilFilter::Lanczos);
+    let mut data = top.data;
+    data.extend_from_slice(&bottom.data);
+    RgbImage { width: CAMERA_W, height: 2 * CAMERA_H, data }
+}
+
+/// The LLaVA-VLA policy.
+pub struct LlavaVla {
+    tower: SiglipHf,
+    projector: GeluMlp,
+    newline: Option<Tensor>,
+    decoder: Decoder,
+    tokenizer: Tokenizer,
+    bins: BinTokenizer,
+    stats: RobotObsStats,
+    opts: LlavaOptions,
+    info: PolicyInfo,
+}
+
+impl LlavaVla {
+    pub fn load(dir: &Path, opts: LlavaOptions) -> Result<Self> {
+        let raw = read_json(&dir.join("config.json"))?;
+        let cfg: LlavaConfig = serde_json::from_value(raw.clone()).map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;
+        cfg.check()?;
+        let text = decoder_config(&raw)?;
+        let vb = Weights::open(dir)?.var_builder(opts.dtype, &opts.device)?;
+        let tower = Self::load_tower(&cfg, &vb)?;
+        let projector = Self::load_projector(tower.config().hidden_size, &vb)?;
+        let d = text.hidden_size;
+        let newline = cfg.appends_newline()?.then(|| crate::nn::get(&vb.pp("model"), &[d], "image_newline")).transpose()?;
+        let head = if text.tied_embeddings()? { LmHead::Tied } else { LmHead::Separate(vb.pp("lm_head")) };
+        let decoder = Decoder::new(&text, vb.pp("model"), head)?;
+        let tokenizer = load_tokenizer(dir)?;
+        let bins = BinTokenizer::new(tokenizer.get_vocab_size(false))?;
+        let stats = RobotObsStats::load(&opts.statistics.clone().unwrap_or_else(|| dir.join(STATS_FILE)))?;
+        let info = PolicyInfo {
+            family: "llava-vla".into(),
+            cameras: CAMERAS.iter().map(|s| s.to_string()).collect(),
+            image_size: tower.config().image_size,
+            proprio_dim: Some(PROPRIO_DIM),
+            action_dim: ACTION_DIM,
+            horizon: HORIZON,
+            num_layers: decoder.num_layers(),
+            default_uaor: opts.default_uaor.clone(),
+            action_low: vec![-1.0; ACTION_DIM],
+            action_high: vec![1.0; ACTION_DIM],
+        };
+        Ok(Self { tower, projector, newline, decoder, tokenizer, bins, stats, opts, info })
+    }
+
+    /// The stored layers are the configured depth minus the deleted last one.
+    fn load_tower(cfg: &LlavaConfig, vb: &VarBuilder) -> Result<SiglipHf> {
+        let tc = cfg.tower()?;
+        let stored = tc.num_hidden_layers.checked_sub(1).filter(|&n| n > 0).ok_or_else(|| Error::Config("vision tower needs ≥ 2 configured layers".into()))?;
+        SiglipHf::new(&tc, stored, vb.pp("model.vision_tower.vision_tower.vision_model"))
+    }
+
+    /// `mlp2x_gelu` is `nn.Sequential(Linear, GELU, Linear)`: keys `.0` and `.2`.
+    fn load_projector(in_dim: usize, vb: &VarBuilder) -> Result<GeluMlp> {
+        let renamed = vb.clone().rename_f(|n: &str| n.replace("mm_projector.fc1.", "mm_projector.0.").replace("mm_projector.fc2.", "mm_projector.2."));
+        GeluMlp::new(in_dim, 2, renamed.pp("model.mm_projector"))
+    }
+
+    pub fn decoder(&self) -> &Decoder {
+        &self.decoder
+    }
+
+    pub fn bins(&self) -> &BinTokenizer {
+        &self.bins
+    }
+
+    /// The 15 proprio bin ids: `((obs - mean) / (std + 1e-5)) / 3`, then the bin tokenizer.
+    pub fn proprio_ids(&self, robot_obs: &[f32]) -> Result<Vec<u32>> {
+        if robot_obs.len() != PROPRIO_DIM || robot_obs.iter().any(|v| !v.is_finite()) {
+            return Err(Error::InvalidInput { field: "proprio".into(), message: format!("expected {PROPRIO_DIM} finite robot_obs values, got {}", robot_obs.len()) });
+        }
+        let s = &self.stats;
+        Ok(robot_obs.iter().enumerate().map(|(i, &v)| self.bins.encode(((v as f64 - s.mean[i]) / (s.std[i] + 1e-5)) / 3.0)).collect())
+    }
+
+    fn tokenize(&self, text: &str) -> Result<Vec<u32>> {
+        let enc = self.tokenizer.encode(text, false).map_err(|e| Error::InvalidInput { field: "instruction".into(), message: format!("cannot tokenize: {e}") })?;
+        Ok(enc.get_ids().to_vec())
+    }
+
+    /// Text ids before the image, and after it (instruction, proprio ids, assistant header).
+    pub fn prompt_ids(&self, instruction: &str, proprio: &[u32]) -> Result<(Vec<u32>, Vec<u32>)> {
+        let head = self.tokenize(&format!("<|im_start|>system\n{SYSTEM_PROMPT}<|im_end|>\n<|im_start|>user\n"))?;
+        let mut tail = self.tokenize(&format!("\n{instruction}\n"))?;
+        tail.extend_from_slice(proprio);
+        tail.extend(self.tokenize("<|im_end|>\n<|im_start|>assistant\n")?);
+        Ok((head, tail))
+    }
+
+    /// The canvas pixels `[1, 3, S, S]` (PIL bicubic to the tower size, SigLIP normalization).
+    pub fn pixels(&self, obs: &Observation) -> Result<Tensor> {
+        let s = self.info.image_size;
+        let canvas = pil_resize(&composite(&obs.images[0], &obs.images[1]), s, s, PilFilter::Bicubic);
+        pixels_from_rgb8(&[canvas.data.as_slice()], (s, s), &[PixelNorm::SIGLIP], &self.opts.device, self.opts.dtype)
+    }
+
+    /// The visual tokens as they enter the LM `[729 or 730, d]`.
+    pub fn visual_tokens(&self, obs: &Observation) -> Result<Tensor> {
+        let tokens = self.projector.forward(&self.tower.forward(&self.pixels(obs)?)?)?.get(0)?;
+        match &self.newline {
+            Some(nl) => Ok(Tensor::cat(&[&tokens, &nl.unsqueeze(0)?], 0)?),
+            None => Ok(tokens),
+        }
+    }
+
+    fn validate(&self, obs: &Observation) -> Result<()> {
+        if obs.images.len() != CAMERAS.len() {
+            return Err(Error::InvalidInput { field: "images".into(), message: format!("expected 2 images (static, gripper), got {}", obs.images.len()) });
+        }
+        match &obs.proprio {
+            Some(p) => self.proprio_ids(p).map(|_| ()),
+            None => Err(Error::InvalidInput { field: "proprio".into(), message: format!("this model needs {PROPRIO_DIM} robot_obs values") }),
+        }
+    }
+}
+
+/// A prompt ready for the LM and the observation memory UaOR reinjects.
+struct Prepared {
+    embeds: Tensor,
+    memory: Tensor,
+}
+
+/// Result of one request: generated ids and, per generating forward, its trace.
+#[derive(Clone, Debug)]
+pub struct Generation {
+    pub tokens: Vec<u32>,
+    pub steps: Option<Vec<Trace>>,
+}
+
+impl LlavaVla {
+    fn prepare(&self, obs: &Observation, opts: &PredictOptions) -> Result<Prepared> {
+        let proprio = self.proprio_ids(obs.proprio.as_deref().unwrap_or(&[]))?;
+        let (head, tail) = self.prompt_ids(&obs.instruction, &proprio)?;
+        let visual = self.visual_tokens(obs)?;
+        let dev = &self.opts.device;
+        let embeds = Tensor::cat(&[self.decoder.embed(&Tensor::new(head.as_slice(), dev)?)?, visual.clone(), self.decoder.embed(&Tensor::new(tail.as_slice(), dev)?)?], 0)?;
+        let vision = match (&self.newline, self.opts.newline_in_memory) {
+            (Some(_), false) => visual.narrow(0, 0, visual.dim(0)? - 1)?,
+            _ => visual,
+        };
+        let proprio_emb = self.decoder.embed(&Tensor::new(proprio.as_slice(), dev)?)?;
+        let parts = opts.uaor.as_ref().map(|p| p.memory).unwrap_or_default();
+        let memory = uaor::build_memory(&parts, Some(&vision), Some(&proprio_emb), None)?;
+        let memory = memory.unwrap_or(proprio_emb);
+        Ok(Prepared { embeds: embeds.unsqueeze(0)?, memory })
+    }
+
+    /// One forward over `x` `[1, S, d]` with the cache; UaOR measures the last position.
+    fn step(&self, x: &Tensor, cache: &mut KvCache, memory: &Tensor, opts: &PredictOptions) -> Result<(u32, Option<Trace>)> {
+        let s = x.dim(1)?;
+        let samples = [UaorSample { memory: Some(memory.clone()), action_positions: vec![s - 1] }];
+        let mut controller = Controller::new(self.decoder.num_layers(), vec![SampleRequest { params: opts.uaor.clone(), trace: opts.trace }])?;
+        let mask = AttentionMask::causal();
+        let input = DecoderInput::new(x, &mask).with_cache(cache).with_uaor(Uaor { controller: &mut controller, samples: &samples });
+        let out = self.decoder.forward(input)?;
+        let logits = self.decoder.logits(&out.hidden.get(0)?.narrow(0, s - 1, 1)?)?;
+        let trace = controller.traces().into_iter().next().flatten();
+        Ok((argmax(&logits.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?)?, trace))
+    }
+
+    /// Greedy decoding of the 35 action tokens for one observation.
+    pub fn generate(&self, obs: &Observation, opts: &PredictOptions) -> Result<Generation> {
+        self.validate(obs)?;
+        let p = self.prepare(obs, opts)?;
+        let mut cache = KvCache::new(self.decoder.num_layers());
+        let (mut tokens, mut steps) = (Vec::with_capacity(NUM_ACTION_TOKENS), Vec::new());
+        let mut x = p.embeds;
+        while tokens.len() < NUM_ACTION_TOKENS {
+            let (tok, trace) = self.step(&x, &mut cache, &p.memory, opts)?;
+            tokens.push(tok);
+            steps.extend(trace);
+            x = self.decoder.embed(&Tensor::new(&[tok], &self.opts.device)?)?.unsqueeze(0)?;
+        }
+        let traced = opts.trace || opts.uaor.is_some();
+        Ok(Generation { tokens, steps: (traced && steps.len() == NUM_ACTION_TOKENS).then_some(steps) })
+    }
+
+    /// 35 ids → 5 × 7 actions (bin centres, step-major), gripper to ±1.
+    pub fn actions(&self, tokens: &[u32]) -> Vec<Vec<f64>> {
+        tokens
+            .chunks(ACTION_DIM)
+            .map(|c| {
+                let mut a: Vec<f64> = c.iter().map(|&t| self.bins.decode(t)).collect();
+                if let Some(g) = a.last_mut() {
+                    *g = if *g > 0.0 { 1.0 } else { -1.0 };
+                }
+                a
+            })
+            .collect()
+    }
+}
+
+/// Index of the first maximum (torch's argmax tie rule).
+fn argmax(v: &[f32]) -> Result<u32> {
+    let mut best: Option<(usize, f32)> = None;
+    for (i, &x) in v.iter().enumerate() {
+        if x.is_nan() {
+            return Err(Error::Config("the model produced NaN logits".into()));
+        }
+        if best.is_none_or(|(_, b)| x > b) {
+            best = Some((i, x));
+        }
+    }
+    best.map(|(i, _)| i as u32).ok_or_else(|| Error::Config("empty logits".into()))
+}
+
+impl Policy for LlavaVla {
+    fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+
+    /// Each sample decodes on its own (own cache, own UaOR decisions).
+    fn predict(&self, batch: &[(Observation, PredictOptions)]) -> Result<Vec<Prediction>> {
+        batch
+            .iter()
+            .map(|(obs, opts)| {
+                let g = self.generate(obs, opts)?;
+                Ok(Prediction { actions: self.actions(&g.tokens), trace: g.steps.map(|steps| PolicyTrace::Steps { steps }) })
+            })
+            .collect()
+    }
+}
