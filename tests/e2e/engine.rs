@@ -18,7 +18,7 @@ fn variant(i: usize) -> Value {
         1 => b["uaor"] = json!({"gamma": 0.3}),
         _ => b["uaor"] = json!({"enabled": false}),
     }
-    b["trace"] = json!(i % 2 == 0);
+    b["trace"] = json!(i.is_multiple_of(2));
     b
 }
 

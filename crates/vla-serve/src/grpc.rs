@@ -26,8 +26,16 @@ pub struct GrpcService {
     pub app: Arc<App>,
 }
 
-/// The client's `grpc-timeout` header (`<digits><unit>`, units H M S m u n).
+/// Answering this much before the client's deadline lets our DEADLINE_EXCEEDED win over
+/// tonic's own timeout layer, which would answer CANCELLED at the same instant.
+const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
+
+/// The client's `grpc-timeout` header (`<digits><unit>`, units H M S m u n), less the margin.
 fn client_timeout<T>(req: &Request<T>) -> Option<Duration> {
+    header_timeout(req).map(|d| d.saturating_sub(DEADLINE_MARGIN))
+}
+
+fn header_timeout<T>(req: &Request<T>) -> Option<Duration> {
     let v = req.metadata().get("grpc-timeout")?.to_str().ok()?;
     let (num, unit) = v.split_at(v.len().checked_sub(1)?);
     let n: u64 = num.parse().ok()?;

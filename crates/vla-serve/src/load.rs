@@ -1,9 +1,10 @@
 //! Loading a policy from a checkpoint directory by its `config.json`'s family.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use candle_core::DType;
+use vla_models::policies::llava_vla::{LlavaOptions, LlavaVla};
 use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::Policy;
 
@@ -17,6 +18,8 @@ pub struct LoadChoices {
     pub default_uaor: Option<uaor::Params>,
     /// OpenVLA-OFT: apply LIBERO's gripper convention to the last action dimension.
     pub libero_gripper: bool,
+    /// LLaVA-VLA: CALVIN `statistics.yaml` (default: inside the checkpoint).
+    pub statistics: Option<PathBuf>,
 }
 
 fn model_type(dir: &Path) -> anyhow::Result<String> {
@@ -41,6 +44,15 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
                 ..d
             };
             Ok(Box::new(OpenVlaOft::load(&dir, opts).with_context(|| format!("loading OpenVLA-OFT from {}", dir.display()))?))
+        }
+        "llava_qwen" => {
+            let opts = LlavaOptions {
+                dtype: choices.dtype,
+                statistics: choices.statistics.clone(),
+                default_uaor: choices.default_uaor.clone(),
+                ..LlavaOptions::default()
+            };
+            Ok(Box::new(LlavaVla::load(&dir, opts).with_context(|| format!("loading LLaVA-VLA from {}", dir.display()))?))
         }
         other => anyhow::bail!("{}: model_type `{other}` is not a supported policy family", dir.display()),
     }

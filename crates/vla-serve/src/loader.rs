@@ -28,6 +28,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         center_crop: cfg.center_crop,
         default_uaor: cfg.default_uaor()?,
         libero_gripper: false,
+        statistics: None,
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
     let policy = load_policy(spec, &choices)?;
@@ -41,7 +42,7 @@ fn resolve(cfg: &ModelConfig) -> anyhow::Result<PathBuf> {
         tracing::warn!(model = %cfg.name, "serving the built-in demo policy: random weights, its actions are meaningless");
         return crate::demo::checkpoint();
     }
-    Ok(vla_models::checkpoint::resolve(&cfg.checkpoint).with_context(|| format!("model `{}`: checkpoint `{}`", cfg.name, cfg.checkpoint))?)
+    vla_models::checkpoint::resolve(&cfg.checkpoint).with_context(|| format!("model `{}`: checkpoint `{}`", cfg.name, cfg.checkpoint))
 }
 
 /// The loader places models on the CPU today; a GPU device fails early and clearly.

@@ -43,6 +43,9 @@ pub struct PredictArgs {
     /// Apply LIBERO's gripper convention (binarize, -1 open / +1 close) to the last dim.
     #[arg(long)]
     pub(crate) libero_gripper: bool,
+    /// LLaVA-VLA: CALVIN `statistics.yaml` (default: the checkpoint's own).
+    #[arg(long)]
+    pub(crate) statistics: Option<PathBuf>,
     #[arg(long)]
     pub(crate) unnorm_key: Option<String>,
     #[arg(long, value_enum, default_value = "f32")]
@@ -99,10 +102,11 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         center_crop: None,
         default_uaor: None,
         libero_gripper: a.libero_gripper,
+        statistics: a.statistics.clone(),
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;
     let policy = load_policy(checkpoint, &choices)?;
-    let opts = PredictOptions { uaor: params, trace: a.trace, center_crop: a.no_center_crop.then_some(false), seed: a.seed };
+    let opts = PredictOptions { uaor: params, trace: a.trace, center_crop: a.no_center_crop.then_some(false), seed: a.seed, ..Default::default() };
     let mut out = policy.predict(&[(obs, opts)])?;
     let pred = out.pop().context("the policy returned no prediction")?;
     print(&pred, a.json)

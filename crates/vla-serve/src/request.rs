@@ -48,7 +48,7 @@ pub fn decode(input: RequestInput, info: &PolicyInfo) -> ServeResult<(Observatio
     let proprio = check_proprio(input.proprio, info)?;
     let uaor = input.uaor.apply(info.default_uaor.as_ref(), input.seed, Some(info.num_layers))?;
     let obs = Observation { images, proprio, instruction: input.instruction };
-    Ok((obs, PredictOptions { uaor, trace: input.trace, center_crop: input.center_crop, seed: input.seed }))
+    Ok((obs, PredictOptions { uaor, trace: input.trace, center_crop: input.center_crop, seed: input.seed, ..Default::default() }))
 }
 
 fn check_instruction(s: &str) -> ServeResult<()> {
@@ -91,7 +91,7 @@ fn decode_encoded(data: &[u8], format: Option<ImageFormat>, field: &str) -> Serv
     reader.limits(limits);
     let rgb = reader.decode().map_err(bad)?.to_rgb8();
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    Ok(RgbImage::new(w, h, rgb.into_raw()).map_err(|e| ServeError::invalid(field, e.to_string()))?)
+    RgbImage::new(w, h, rgb.into_raw()).map_err(|e| ServeError::invalid(field, e.to_string()))
 }
 
 fn decode_raw(data: &[u8], height: usize, width: usize, channels: usize, field: &str) -> ServeResult<RgbImage> {

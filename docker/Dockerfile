@@ -1,0 +1,40 @@
+# syntax=docker/dockerfile:1
+# CPU image of vla-serve.
+#   docker build -f docker/Dockerfile -t vla-serve .
+#   docker run --rm -p 8000:8000 -p 50051:50051 vla-serve                      # demo policy
+#   docker run --rm -p 8000:8000 -p 50051:50051 -v /data/models:/models:ro \
+#     -v $PWD/my.toml:/config/vla-serve.toml:ro -e VLA_SERVE_CONFIG=/config/vla-serve.toml vla-serve
+# Contract: checkpoints under /models (read-only is fine; `hf://` downloads go to /models/hf
+# when writable), config via VLA_SERVE_CONFIG or `--config`, REST :8000, gRPC :50051,
+# runs as uid 10001, SIGTERM drains in-flight requests and exits 0.
+
+FROM rust:1-bookworm AS build
+WORKDIR /src
+COPY . .
+RUN --mount=type=cache,target=/usr/local/cargo/registry \
+    --mount=type=cache,target=/src/target \
+    cargo build --release --locked -p vla-serve \
+ && install -D target/release/vla-serve /out/vla-serve
+
+FROM debian:bookworm-slim
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends ca-certificates curl \
+ && rm -rf /var/lib/apt/lists/* \
+ && useradd --system --uid 10001 --create-home --home-dir /home/vla vla \
+ && mkdir -p /models /config \
+ && chown vla:vla /models
+COPY --from=build /out/vla-serve /usr/local/bin/vla-serve
+COPY configs /etc/vla-serve/configs
+ENV VLA_SERVE_CONFIG=/etc/vla-serve/configs/docker.toml \
+    HF_HOME=/models/hf \
+    XDG_CACHE_HOME=/home/vla/.cache \
+    RUST_LOG=info
+USER vla
+WORKDIR /home/vla
+VOLUME ["/models"]
+EXPOSE 8000 50051
+# Healthy once every model has loaded (503 while loading).
+HEALTHCHECK --interval=10s --timeout=3s --start-period=300s --retries=3 \
+  CMD curl -fsS http://127.0.0.1:8000/readyz >/dev/null || exit 1
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["vla-serve", "serve"]
