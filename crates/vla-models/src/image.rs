@@ -1,5 +1,6 @@
 //! Images as policies take them, and the OpenVLA-style pixel preprocessing: TensorFlow's
-//! antialiased Lanczos-3 resize and the 90 %-area centre crop (`crop_and_resize`, bilinear).
+//! antialiased Lanczos-3 resize and the 90 %-area centre crop (`crop_and_resize`, bilinear);
+//! Pillow's bicubic resize for the torchvision/timm pipelines (CogACT).
 
 use crate::{Error, Result};
 
@@ -103,6 +104,90 @@ pub fn center_crop(img: &RgbImage, crop_scale: f64) -> RgbImage {
         }
     }
     RgbImage { width: w, height: h, data }
+}
+
+/// Fixed-point bits of Pillow's 8-bit resampling coefficients (`32 - 8 - 2`).
+const PIL_PRECISION_BITS: u32 = 22;
+
+/// Pillow's bicubic kernel (`a = -0.5`, support 2).
+fn pil_bicubic(x: f64) -> f64 {
+    const A: f64 = -0.5;
+    let x = x.abs();
+    if x < 1.0 {
+        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        (((x - 5.0) * x + 8.0) * x - 4.0) * A
+    } else {
+        0.0
+    }
+}
+
+/// Per output index: first input index and fixed-point weights, as Pillow's
+/// `precompute_coeffs` + `normalize_coeffs_8bpc` (the support widens by the scale when shrinking).
+fn pil_taps(input: usize, output: usize) -> Vec<(usize, Vec<i64>)> {
+    let scale = input as f64 / output as f64;
+    let filterscale = scale.max(1.0);
+    let support = 2.0 * filterscale;
+    let ss = 1.0 / filterscale;
+    let one = (1i64 << PIL_PRECISION_BITS) as f64;
+    (0..output)
+        .map(|i| {
+            let center = (i as f64 + 0.5) * scale;
+            // C casts truncate toward zero; negative starts clamp to 0 either way.
+            let lo = ((center - support + 0.5) as i64).max(0) as usize;
+            let hi = ((center + support + 0.5) as i64).min(input as i64) as usize;
+            let w: Vec<f64> = (lo..hi).map(|j| pil_bicubic((j as f64 - center + 0.5) * ss)).collect();
+            let sum: f64 = w.iter().sum();
+            let fixed = w
+                .iter()
+                .map(|v| {
+                    let v = if sum != 0.0 { v / sum } else { *v };
+                    if v < 0.0 { (-0.5 + v * one) as i64 } else { (0.5 + v * one) as i64 }
+                })
+                .collect();
+            (lo, fixed)
+        })
+        .collect()
+}
+
+/// Pillow's `clip8`: round (the accumulator starts at one half), shift, clamp to u8.
+fn pil_clip8(acc: i64) -> u8 {
+    (acc >> PIL_PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// One separable pass over `src` (`w x h`, 3 channels) along x (`horizontal`) or y.
+fn pil_pass(src: &[u8], (w, h): (usize, usize), taps: &[(usize, Vec<i64>)], horizontal: bool) -> Vec<u8> {
+    let (ow, oh) = if horizontal { (taps.len(), h) } else { (w, taps.len()) };
+    let mut out = vec![0u8; ow * oh * 3];
+    for y in 0..oh {
+        for x in 0..ow {
+            let (lo, ws) = &taps[if horizontal { x } else { y }];
+            for c in 0..3 {
+                let mut acc = 1i64 << (PIL_PRECISION_BITS - 1);
+                for (k, wt) in ws.iter().enumerate() {
+                    let (sx, sy) = if horizontal { (lo + k, y) } else { (x, lo + k) };
+                    acc += src[(sy * w + sx) * 3 + c] as i64 * wt;
+                }
+                out[(y * ow + x) * 3 + c] = pil_clip8(acc);
+            }
+        }
+    }
+    out
+}
+
+/// Resizes to `out_w x out_h` exactly as Pillow's `Image.resize(..., BICUBIC)` on an RGB image
+/// (what torchvision's `Resize` does to a PIL image): horizontal pass to u8, then vertical;
+/// a pass whose size does not change is skipped.
+pub fn resize_bicubic_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
+    let (w, h) = (img.width, img.height);
+    let mut data = img.data.clone();
+    if out_w != w {
+        data = pil_pass(&data, (w, h), &pil_taps(w, out_w), true);
+    }
+    if out_h != h {
+        data = pil_pass(&data, (out_w, h), &pil_taps(h, out_h), false);
+    }
+    RgbImage { width: out_w, height: out_h, data }
 }
 
 /// To `size x size` (resized only when it is not already), optionally centre-cropped.

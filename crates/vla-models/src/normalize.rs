@@ -26,6 +26,11 @@ pub fn normalize_bounds_q01_q99(field: &str, p: &[f32], stats: &NormStats) -> Re
 
 /// `0.5 (x + 1)(q99 - q01 + 1e-8) + q01` where the mask is set, `x` elsewhere, in f64.
 pub fn unnormalize_bounds_q01_q99(x: &[f32], stats: &NormStats) -> Result<Vec<f64>> {
+    unnormalize_q01_q99_with_eps(x, stats, RANGE_EPS)
+}
+
+/// As [`unnormalize_bounds_q01_q99`] with `range_eps` added to `q99 - q01` (CogACT adds none).
+pub fn unnormalize_q01_q99_with_eps(x: &[f32], stats: &NormStats, range_eps: f64) -> Result<Vec<f64>> {
     let (q01, q99) = (stats.q01()?, stats.q99()?);
     check_len("actions", x.len(), q01.len())?;
     let mask = stats.mask_or_all();
@@ -33,7 +38,7 @@ pub fn unnormalize_bounds_q01_q99(x: &[f32], stats: &NormStats) -> Result<Vec<f6
         .enumerate()
         .map(|(i, &v)| {
             let v = v as f64;
-            if mask.get(i).copied().unwrap_or(true) { 0.5 * (v + 1.0) * (q99[i] - q01[i] + RANGE_EPS) + q01[i] } else { v }
+            if mask.get(i).copied().unwrap_or(true) { 0.5 * (v + 1.0) * (q99[i] - q01[i] + range_eps) + q01[i] } else { v }
         })
         .collect())
 }

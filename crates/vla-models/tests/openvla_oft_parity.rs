@@ -65,7 +65,7 @@ fn observation(o: &Obs) -> Result<Observation> {
 
 /// Fixture images are already preprocessed: parity runs without the centre crop.
 fn request(case: &Case) -> PredictOptions {
-    PredictOptions { uaor: case.uaor.clone(), trace: case.uaor.is_some(), center_crop: Some(false), seed: None }
+    PredictOptions { uaor: case.uaor.clone(), trace: case.uaor.is_some(), center_crop: Some(false), ..PredictOptions::default() }
 }
 
 fn rel_err(got: &[Vec<f64>], want: &[Vec<f64>]) -> f64 {

@@ -386,6 +386,55 @@ impl Walker<'_> {
     }
 }
 
+/// A [`VarBuilder`](candle_nn::VarBuilder) backend reading tensors lazily from an archive,
+/// named relative to `root` (e.g. CogACT's `model`): only the tensors a module asks for are
+/// ever read, so unused components (`ema_diffusion`) and blocks cost nothing.
+struct ArchiveBackend {
+    archive: TorchArchive,
+    prefix: String,
+}
+
+impl ArchiveBackend {
+    fn load(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let full = format!("{}{name}", self.prefix);
+        let t = self.archive.get(&full, &Device::Cpu).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        t.to_dtype(dtype)?.to_device(dev)
+    }
+}
+
+impl candle_nn::var_builder::SimpleBackend for ArchiveBackend {
+    fn get(&self, s: candle_core::Shape, name: &str, _: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let t = self.load(name, dtype, dev)?;
+        if t.shape() != &s {
+            return Err(candle_core::Error::UnexpectedShape { msg: format!("shape mismatch for {name}"), expected: s, got: t.shape().clone() }.bt());
+        }
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.load(name, dtype, dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.archive.tensors.contains_key(&format!("{}{name}", self.prefix))
+    }
+}
+
+impl TorchArchive {
+    /// A var builder over the tensors under `root` (`None` = all), read on demand.
+    pub fn into_var_builder(self, root: Option<&str>, dtype: DType, device: &Device) -> Result<candle_nn::VarBuilder<'static>> {
+        let prefix = root.map(|r| format!("{r}.")).unwrap_or_default();
+        if !prefix.is_empty() && !self.has_prefix(&prefix) {
+            return Err(Error::Checkpoint {
+                path: self.path.clone(),
+                message: format!("no tensors under `{}`; top-level entries with tensors: {:?}", &prefix[..prefix.len() - 1], self.top_level()),
+            });
+        }
+        let backend = ArchiveBackend { archive: self, prefix };
+        Ok(candle_nn::VarBuilder::from_backend(Box::new(backend), dtype, device.clone()))
+    }
+}
+
 /// Read a torch archive's tensors with nested dicts flattened to dotted names. With
 /// `root = Some("model")` only the tensors under the top-level `model` entry, named relative to
 /// it (CogACT: `llm_backbone.llm.model.layers.0...`, `projector.0.weight`, ...). CPU tensors in

@@ -13,6 +13,7 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::get_checked;
+use crate::nn::linear;
 use crate::{Error, Result};
 
 /// The DiT's non-affine LayerNorms (`elementwise_affine=False, eps=1e-6`).
@@ -118,19 +119,17 @@ impl DitConfig {
         if self.noise_schedule != "squaredcos_cap_v2" {
             return bad(format!("noise_schedule `{}` is not supported (squaredcos_cap_v2)", self.noise_schedule));
         }
-        if self.num_heads == 0 || self.hidden_size % self.num_heads != 0 || self.depth == 0 {
-            return bad(format!("hidden_size {} / num_heads {} / depth {} do not form a DiT", self.hidden_size, self.num_heads, self.depth));
+        if self.num_heads == 0 || !self.hidden_size.is_multiple_of(self.num_heads) || self.depth == 0 {
+            return bad(format!(
+                "hidden_size {} / num_heads {} / depth {} do not form a DiT",
+                self.hidden_size, self.num_heads, self.depth
+            ));
         }
         if self.diffusion_steps < 2 || self.in_channels == 0 || self.token_size == 0 || self.mlp_hidden() == 0 {
             return bad("diffusion_steps >= 2 and positive widths are required".into());
         }
         Ok(())
     }
-}
-
-/// A Linear with bias, shapes checked against the names in the checkpoint.
-fn linear(vb: &VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
-    Ok(Linear::new(get_checked(vb, (out_dim, in_dim), "weight")?, Some(get_checked(vb, out_dim, "bias")?)))
 }
 
 /// LayerNorm without affine weights.
@@ -164,10 +163,10 @@ impl Block {
     fn new(cfg: &DitConfig, vb: VarBuilder) -> Result<Self> {
         let (d, h) = (cfg.hidden_size, cfg.mlp_hidden());
         Ok(Self {
-            qkv: linear(&vb.pp("attn.qkv"), d, 3 * d)?,
-            proj: linear(&vb.pp("attn.proj"), d, d)?,
-            fc1: linear(&vb.pp("mlp.fc1"), d, h)?,
-            fc2: linear(&vb.pp("mlp.fc2"), h, d)?,
+            qkv: linear(d, 3 * d, vb.pp("attn.qkv"))?,
+            proj: linear(d, d, vb.pp("attn.proj"))?,
+            fc1: linear(d, h, vb.pp("mlp.fc1"))?,
+            fc2: linear(h, d, vb.pp("mlp.fc2"))?,
             heads: cfg.num_heads,
         })
     }
@@ -211,23 +210,30 @@ impl Dit {
         cfg.validate()?;
         let vb = vb.set_dtype(DType::F32);
         let (d, c) = (cfg.hidden_size, cfg.in_channels);
+        // The width first: a wrong DiT-S/B/L name shows up as this tensor's shape.
+        let x_embedder = linear(c, d, vb.pp("x_embedder.linear"))?;
         let depth = (0..).take_while(|i| vb.contains_tensor(&format!("blocks.{i}.attn.qkv.weight"))).count();
         if depth != cfg.depth {
-            return Err(Error::Config(format!("action model: config says depth {}, the checkpoint has {depth} blocks under {}.blocks", cfg.depth, vb.prefix())));
+            return Err(Error::Config(format!(
+                "action model: config says depth {}, the checkpoint has {depth} blocks under {}.blocks",
+                cfg.depth,
+                vb.prefix()
+            )));
         }
-        let uncondition = (cfg.class_dropout_prob > 0.0).then(|| get_checked(&vb.pp("z_embedder"), (1, cfg.token_size), "uncondition")).transpose()?;
+        let uncondition =
+            (cfg.class_dropout_prob > 0.0).then(|| get_checked(&vb.pp("z_embedder"), (1, cfg.token_size), "uncondition")).transpose()?;
         let half = FREQ_DIM / 2;
         // As torch: the f32 constant times f32 indices, divided, exponentiated in f32.
         let scale = -(MAX_PERIOD.ln() as f32);
         let freqs: Vec<f32> = (0..half).map(|i| (scale * i as f32 / half as f32).exp()).collect();
         Ok(Self {
-            x_embedder: linear(&vb.pp("x_embedder.linear"), c, d)?,
-            t_mlp: (linear(&vb.pp("t_embedder.mlp.0"), FREQ_DIM, d)?, linear(&vb.pp("t_embedder.mlp.2"), d, d)?),
-            z_embedder: linear(&vb.pp("z_embedder.linear"), cfg.token_size, d)?,
+            x_embedder,
+            t_mlp: (linear(FREQ_DIM, d, vb.pp("t_embedder.mlp.0"))?, linear(d, d, vb.pp("t_embedder.mlp.2"))?),
+            z_embedder: linear(cfg.token_size, d, vb.pp("z_embedder.linear"))?,
             uncondition,
             positions: get_checked(&vb, (cfg.num_positions(), d), "positional_embedding")?,
             blocks: (0..cfg.depth).map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")))).collect::<Result<_>>()?,
-            final_linear: linear(&vb.pp("final_layer.linear"), d, c)?,
+            final_linear: linear(d, c, vb.pp("final_layer.linear"))?,
             norm: PlainNorm::new(d, vb.device())?,
             freqs: Tensor::from_vec(freqs, (1, half), vb.device())?,
             cfg: cfg.clone(),
@@ -279,14 +285,22 @@ impl Dit {
             message: "this action model has no unconditional vector: guidance must be <= 1".into(),
         })?;
         let unc = unc.unsqueeze(0)?.broadcast_as((b, 1, self.cfg.token_size))?.contiguous()?;
-        let out = self.forward(&Tensor::cat(&[x, x], 0)?, &Tensor::full(t as f32, 2 * b, self.device())?, &Tensor::cat(&[cond, &unc], 0)?)?;
+        let out =
+            self.forward(&Tensor::cat(&[x, x], 0)?, &Tensor::full(t as f32, 2 * b, self.device())?, &Tensor::cat(&[cond, &unc], 0)?)?;
         let (e_c, e_u) = (out.narrow(0, 0, b)?, out.narrow(0, b, b)?);
         Ok((&e_u + (e_c - &e_u)?.broadcast_mul(scales)?)?)
     }
 
     /// Runs `plan` from `noise` `[B, T, C]`. `step_noise` is drawn once per step (DDPM adds it;
     /// DDIM ignores it, so the caller's stream stays aligned either way).
-    pub fn sample(&self, plan: &SamplingPlan, cond: &Tensor, noise: Tensor, scales: Option<&Tensor>, step_noise: &mut dyn FnMut() -> Result<Tensor>) -> Result<Tensor> {
+    pub fn sample(
+        &self,
+        plan: &SamplingPlan,
+        cond: &Tensor,
+        noise: Tensor,
+        scales: Option<&Tensor>,
+        step_noise: &mut dyn FnMut() -> Result<Tensor>,
+    ) -> Result<Tensor> {
         let mut x = noise;
         for k in (0..plan.len()).rev() {
             let eps = self.guided_eps(&x, plan.timestep_map[k], cond, scales)?;
@@ -334,7 +348,10 @@ impl SamplingConfig {
 
     pub fn validate(&self) -> Result<()> {
         if !self.guidance.is_finite() || self.guidance < 0.0 {
-            return Err(Error::InvalidInput { field: "guidance".into(), message: format!("must be finite and >= 0, got {}", self.guidance) });
+            return Err(Error::InvalidInput {
+                field: "guidance".into(),
+                message: format!("must be finite and >= 0, got {}", self.guidance),
+            });
         }
         if self.steps == 0 {
             return Err(Error::InvalidInput { field: "steps".into(), message: "must be at least 1".into() });
@@ -356,9 +373,16 @@ fn steps_error(n: usize, steps: usize, why: &str) -> Error {
 /// Upstream's `ddimN`: the first integer stride whose `range(0, n, stride)` has `steps` entries.
 pub fn ddim_timesteps(n: usize, steps: usize) -> Result<Vec<usize>> {
     if steps == 1 {
-        return if DDIM_SINGLE_STEP < n { Ok(vec![DDIM_SINGLE_STEP]) } else { Err(steps_error(n, steps, "upstream's single DDIM step is 50")) };
+        return if DDIM_SINGLE_STEP < n {
+            Ok(vec![DDIM_SINGLE_STEP])
+        } else {
+            Err(steps_error(n, steps, "upstream's single DDIM step is 50"))
+        };
     }
-    (1..n).find(|stride| n.div_ceil(*stride) == steps).map(|stride| (0..n).step_by(stride).collect()).ok_or_else(|| steps_error(n, steps, "no integer stride gives exactly that many"))
+    (1..n)
+        .find(|stride| n.div_ceil(*stride) == steps)
+        .map(|stride| (0..n).step_by(stride).collect())
+        .ok_or_else(|| steps_error(n, steps, "no integer stride gives exactly that many"))
 }
 
 /// Upstream's section-count respacing with one section: `round(k (n−1)/(steps−1))`, the
@@ -414,7 +438,13 @@ impl SamplingPlan {
                 map.push(i);
             }
         }
-        let ac: Vec<f64> = betas.iter().scan(1.0f64, |p, b| { *p *= 1.0 - b; Some(*p) }).collect();
+        let ac: Vec<f64> = betas
+            .iter()
+            .scan(1.0f64, |p, b| {
+                *p *= 1.0 - b;
+                Some(*p)
+            })
+            .collect();
         let prev: Vec<f64> = std::iter::once(1.0).chain(ac.iter().copied()).take(ac.len()).collect();
         let var: Vec<f64> = (0..ac.len()).map(|k| betas[k] * (1.0 - prev[k]) / (1.0 - ac[k])).collect();
         // The first posterior variance is 0; upstream clips its log to the second one's.
@@ -493,7 +523,13 @@ mod tests {
         let betas = cosine_betas(100);
         assert!(betas.iter().all(|b| *b > 0.0 && *b <= 0.999));
         let plan = SamplingPlan::new(100, &SamplingConfig { sampler: SamplerKind::Ddpm, steps: 100, guidance: 1.0 }).unwrap();
-        let ac: Vec<f64> = betas.iter().scan(1.0, |p, b| { *p *= 1.0 - b; Some(*p) }).collect();
+        let ac: Vec<f64> = betas
+            .iter()
+            .scan(1.0, |p, b| {
+                *p *= 1.0 - b;
+                Some(*p)
+            })
+            .collect();
         for k in [0, 37, 99] {
             assert!((plan.sqrt_recip[k] - (1.0 / ac[k]).sqrt()).abs() < 1e-12);
         }

@@ -1,6 +1,7 @@
 //! Policies: one file per model family, each composing the shared modules with its own
 //! sequence assembly, all behind one [`Policy`] trait.
 
+pub mod cogact;
 pub mod llava_vla;
 pub mod openvla_oft;
 
@@ -48,6 +49,13 @@ pub struct PredictOptions {
     /// Override the checkpoint's centre-crop default.
     pub center_crop: Option<bool>,
     pub seed: Option<u64>,
+    /// Diffusion heads (CogACT): the initial noise, row-major `[horizon, action_dim]`; it
+    /// takes precedence over `seed` for the first draw.
+    pub noise: Option<Vec<f32>>,
+    /// Diffusion heads: sampling steps (`None` = the model's default).
+    pub steps: Option<usize>,
+    /// Diffusion heads: classifier-free guidance scale (`None` = the model's default).
+    pub guidance: Option<f32>,
 }
 
 /// Per-layer trace of one forward, or one per decoding step (autoregressive models).

@@ -2,7 +2,9 @@
 //! benchmarks (no download). Sizes travel in the config fields of
 //! `shared/spec/checkpoint-extensions.md`, so the ordinary loaders read them back.
 
+pub mod cogact;
 pub mod llama;
+pub mod llava_vla;
 pub mod openvla_oft;
 
 use std::collections::HashMap;

@@ -11,11 +11,11 @@ use serde_json::{json, Value};
 use super::{create_dir, write_json, write_llama_tokenizer, write_sharded, Size, TensorSet};
 use crate::Result;
 
-struct VitSize {
-    embed: usize,
-    depth: usize,
-    heads: usize,
-    mlp_ratio: f64,
+pub(crate) struct VitSize {
+    pub embed: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub mlp_ratio: f64,
 }
 
 /// Llama-2-shaped decoder sizes.
@@ -32,14 +32,14 @@ impl LlamaSize {
     pub(crate) const TINY: Self = Self { d: 64, layers: 4, heads: 4, inter: 128 };
 }
 
-struct Sizes {
-    dino: VitSize,
-    siglip: VitSize,
-    llm: LlamaSize,
-    min_vocab: usize,
+pub(crate) struct Sizes {
+    pub dino: VitSize,
+    pub siglip: VitSize,
+    pub llm: LlamaSize,
+    pub min_vocab: usize,
 }
 
-fn sizes(size: Size) -> Sizes {
+pub(crate) fn sizes(size: Size) -> Sizes {
     match size {
         Size::Tiny => Sizes {
             dino: VitSize { embed: 32, depth: 3, heads: 2, mlp_ratio: 4.0 },
@@ -62,7 +62,7 @@ const ACTION_DIM: usize = 7;
 const PROPRIO_DIM: usize = 8;
 const STEP: u32 = 150_000;
 
-fn vit_args(v: &VitSize, dino: bool) -> Value {
+pub(crate) fn vit_args(v: &VitSize, dino: bool) -> Value {
     json!({
         "img_size": IMG, "patch_size": PATCH, "embed_dim": v.embed, "depth": v.depth,
         "num_heads": v.heads, "mlp_ratio": v.mlp_ratio,
@@ -73,7 +73,7 @@ fn vit_args(v: &VitSize, dino: bool) -> Value {
 }
 
 /// timm tensors of one ViT (including the blocks and heads inference never reads).
-fn vit(ts: &mut TensorSet, p: &str, v: &VitSize, dino: bool) -> Result<()> {
+pub(crate) fn vit(ts: &mut TensorSet, p: &str, v: &VitSize, dino: bool) -> Result<()> {
     let (d, hidden) = (v.embed, (v.embed as f64 * v.mlp_ratio) as usize);
     let patches = (IMG / PATCH) * (IMG / PATCH);
     if dino {
