@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use candle_core::DType;
+use vla_models::policies::cogact::{CogAct, CogactOptions};
 use vla_models::policies::llava_vla::{LlavaOptions, LlavaVla};
 use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::Policy;
@@ -20,13 +21,20 @@ pub struct LoadChoices {
     pub libero_gripper: bool,
     /// LLaVA-VLA: CALVIN `statistics.yaml` (default: inside the checkpoint).
     pub statistics: Option<PathBuf>,
+    /// CogACT: a `tokenizer.json` when the checkpoint has none (the official repos ship none).
+    pub tokenizer: Option<PathBuf>,
 }
 
+/// The family key of a checkpoint: its `model_type`, or `cogact` for CogACT's config
+/// (which has none but names an `action_model_type`).
 fn model_type(dir: &Path) -> anyhow::Result<String> {
     let path = dir.join("config.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    Ok(v.get("model_type").and_then(|m| m.as_str()).unwrap_or_default().to_string())
+    if let Some(m) = v.get("model_type").and_then(|m| m.as_str()) {
+        return Ok(m.to_string());
+    }
+    Ok(if v.get("action_model_type").is_some() { "cogact" } else { "" }.to_string())
 }
 
 pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn Policy>> {
@@ -53,6 +61,16 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
                 ..LlavaOptions::default()
             };
             Ok(Box::new(LlavaVla::load(&dir, opts).with_context(|| format!("loading LLaVA-VLA from {}", dir.display()))?))
+        }
+        "cogact" => {
+            let opts = CogactOptions {
+                dtype: choices.dtype,
+                unnorm_key: choices.unnorm_key.clone(),
+                tokenizer: choices.tokenizer.clone(),
+                default_uaor: choices.default_uaor.clone(),
+                ..CogactOptions::default()
+            };
+            Ok(Box::new(CogAct::load(&dir, opts).with_context(|| format!("loading CogACT from {}", dir.display()))?))
         }
         other => anyhow::bail!("{}: model_type `{other}` is not a supported policy family", dir.display()),
     }

@@ -29,6 +29,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         default_uaor: cfg.default_uaor()?,
         libero_gripper: false,
         statistics: None,
+        tokenizer: None,
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
     let policy = load_policy(spec, &choices)?;

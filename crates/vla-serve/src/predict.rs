@@ -46,6 +46,18 @@ pub struct PredictArgs {
     /// LLaVA-VLA: CALVIN `statistics.yaml` (default: the checkpoint's own).
     #[arg(long)]
     pub(crate) statistics: Option<PathBuf>,
+    /// CogACT: `tokenizer.json` to use when the checkpoint ships none.
+    #[arg(long)]
+    pub(crate) tokenizer: Option<PathBuf>,
+    /// Diffusion / flow heads: the initial noise, a float32 `.npy` of `[horizon, action_dim]`.
+    #[arg(long)]
+    pub(crate) noise: Option<PathBuf>,
+    /// Diffusion heads: sampling steps.
+    #[arg(long)]
+    pub(crate) steps: Option<usize>,
+    /// Diffusion heads: classifier-free guidance scale.
+    #[arg(long)]
+    pub(crate) guidance: Option<f32>,
     #[arg(long)]
     pub(crate) unnorm_key: Option<String>,
     #[arg(long, value_enum, default_value = "f32")]
@@ -103,10 +115,20 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         default_uaor: None,
         libero_gripper: a.libero_gripper,
         statistics: a.statistics.clone(),
+        tokenizer: a.tokenizer.clone(),
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;
     let policy = load_policy(checkpoint, &choices)?;
-    let opts = PredictOptions { uaor: params, trace: a.trace, center_crop: a.no_center_crop.then_some(false), seed: a.seed, ..Default::default() };
+    let noise = a.noise.as_ref().map(|p| read_noise(p, policy.info())).transpose()?;
+    let opts = PredictOptions {
+        uaor: params,
+        trace: a.trace,
+        center_crop: a.no_center_crop.then_some(false),
+        seed: a.seed,
+        noise,
+        steps: a.steps,
+        guidance: a.guidance,
+    };
     let mut out = policy.predict(&[(obs, opts)])?;
     let pred = out.pop().context("the policy returned no prediction")?;
     print(&pred, a.json)
@@ -130,4 +152,13 @@ pub(crate) fn print(pred: &Prediction, json: bool) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `--noise`: a float32 `.npy` of exactly `[horizon, action_dim]`, row-major.
+fn read_noise(path: &std::path::Path, info: &vla_models::policies::PolicyInfo) -> anyhow::Result<Vec<f32>> {
+    let t = candle_core::Tensor::read_npy(path).with_context(|| format!("--noise {}", path.display()))?;
+    anyhow::ensure!(t.dtype() == candle_core::DType::F32, "--noise {}: dtype {:?}, expected float32", path.display(), t.dtype());
+    let want = [info.horizon, info.action_dim];
+    anyhow::ensure!(t.dims() == want, "--noise {}: shape {:?}, expected {:?}", path.display(), t.dims(), want);
+    Ok(t.flatten_all()?.to_vec1::<f32>()?)
 }

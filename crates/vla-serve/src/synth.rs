@@ -11,6 +11,10 @@ use crate::cli::DtypeArg;
 pub enum Family {
     #[value(name = "openvla-oft")]
     OpenvlaOft,
+    #[value(name = "cogact")]
+    Cogact,
+    #[value(name = "llava-vla")]
+    LlavaVla,
     /// A plain HF Llama causal LM (the decoder benchmark's model).
     Llama,
 }
@@ -33,6 +37,8 @@ pub fn run(a: SynthArgs) -> anyhow::Result<()> {
     let size: Size = a.size.parse()?;
     match a.family {
         Family::OpenvlaOft => synth::openvla_oft::synth(&a.out, size, a.seed, a.dtype.dtype())?,
+        Family::Cogact => synth::cogact::synth(&a.out, size, a.seed, a.dtype.dtype())?,
+        Family::LlavaVla => synth::llava_vla::synth(&a.out, size, a.seed, a.dtype.dtype())?,
         Family::Llama => synth::llama::synth(&a.out, size, a.seed, a.dtype.dtype())?,
     }
     tracing::info!(out = %a.out.display(), "synthesized checkpoint (random weights: its actions are meaningless)");
