@@ -112,3 +112,20 @@ fn synthesized_checkpoint_predicts_in_the_official_layout() {
     assert!(first["actions"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap()).all(|v| v.as_f64().unwrap().is_finite()));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn cogact_reproduces_a_chunk_from_its_initial_noise() {
+    let f = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/cogact");
+    let exp: Value = serde_json::from_str(&std::fs::read_to_string(f.join("expected.json")).unwrap()).unwrap();
+    let o = &exp["observations"][0];
+    let off = o["cases"].as_array().unwrap().iter().find(|c| c["name"] == "off").unwrap();
+    let (tiny, img, noise) = (f.join("tiny"), f.join("obs0.png"), f.join("obs0_noise.npy"));
+    let out = json_of(&run(&["predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction", o["instruction"].as_str().unwrap(),
+        "--image", img.to_str().unwrap(), "--noise", noise.to_str().unwrap(), "--uaor", "off", "--json"]));
+    assert_eq!(out["actions"].as_array().unwrap().len(), 16);
+    assert!(max_rel(&out["actions"], &off["actions"]) < 1e-4);
+    // A wrong-shaped noise file is refused with its shape named.
+    let bad = run(&["predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction", "x", "--image", img.to_str().unwrap(),
+        "--noise", f.join("../openvla-oft/expected.safetensors").to_str().unwrap(), "--json"]);
+    assert!(!bad.status.success());
+}
