@@ -190,28 +190,30 @@ async fn a_caller_that_goes_away_is_not_computed() {
 #[tokio::test]
 async fn a_client_deadline_answers_deadline_exceeded() {
     bounded(async {
-        // A lone request waits 300 ms for batch-mates; the 50 ms deadline passes first.
-        let s = Server::demo_with("[limits]\nmax_batch = 2\nbatch_wait_ms = 300").ready().await;
+        // A lone request waits 1 s for batch-mates; the 150 ms deadline passes first.
+        let s = Server::demo_with("[limits]\nmax_batch = 2\nbatch_wait_ms = 1000").ready().await;
         let mut g = grpc_client(&s).await;
         let mut req = tonic::Request::new(pb::PredictRequest { observation: Some(observation(0)) });
-        req.set_timeout(Duration::from_millis(50));
+        req.set_timeout(Duration::from_millis(150));
         let started = std::time::Instant::now();
         let e = g.predict(req).await.unwrap_err();
-        assert!(started.elapsed() < Duration::from_millis(250), "answered after {:?}", started.elapsed());
+        assert!(started.elapsed() < Duration::from_millis(800), "answered after {:?}", started.elapsed());
         // The server answers DEADLINE_EXCEEDED just before the deadline; tonic's client may
         // give up first on its own clock and report CANCELLED.
         assert!(matches!(e.code(), tonic::Code::DeadlineExceeded | tonic::Code::Cancelled), "{e:?}");
         let c = reqwest::Client::new();
-        let want = "vla_requests_total{model=\"demo\",api=\"grpc\",code=\"deadline_exceeded\"} 1";
+        // Whoever answered, the server skipped it before compute.
+        let want = "vla_dropped_total{model=\"demo\",reason=\"deadline\"} 1";
         let mut text = String::new();
         for _ in 0..100 {
             text = c.get(format!("{}/metrics", s.rest)).send().await.unwrap().text().await.unwrap();
-            if text.contains(want) && text.contains("vla_dropped_total{model=\"demo\",reason=\"deadline\"} 1") {
+            if text.contains(want) {
                 break;
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
-        assert!(text.contains(want) && text.contains("reason=\"deadline\"} 1"), "{text}");
+        assert!(text.contains(want), "{text}");
+        assert!(!text.contains("vla_batch_size_count"), "nothing was computed:\n{text}");
         assert!(g.predict(pb::PredictRequest { observation: Some(observation(0)) }).await.is_ok());
     })
     .await

@@ -61,8 +61,10 @@ impl App {
     pub async fn predict(&self, model: Option<&str>, input: RequestInput, client_deadline: Option<Duration>, api: &'static str) -> ServeResult<Answer> {
         let start = Instant::now();
         let label = model.filter(|m| !m.is_empty()).unwrap_or("").to_string();
+        let mut guard = CancelGuard { app: self, model: self.model_label(&label), api, armed: true };
         let result = self.predict_inner(model, input, self.deadline(client_deadline, start), start).await;
-        let name = result.as_ref().map(|a| a.model.clone()).unwrap_or_else(|_| self.model_label(&label));
+        guard.armed = false;
+        let name = result.as_ref().map(|a| a.model.clone()).unwrap_or(guard.model.clone());
         let code = result.as_ref().map_or_else(|e| e.code.as_str(), |_| "ok");
         self.metrics.request(&name, api, code, start.elapsed());
         if let Err(e) = &result {
@@ -96,6 +98,22 @@ impl App {
             batch_size: reply.batch_size,
         };
         Ok(Answer { model: handle.name.clone(), info, prediction: reply.prediction, timing })
+    }
+}
+
+/// Counts a request whose caller went away (its future dropped) as `cancelled`.
+struct CancelGuard<'a> {
+    app: &'a App,
+    model: String,
+    api: &'static str,
+    armed: bool,
+}
+
+impl Drop for CancelGuard<'_> {
+    fn drop(&mut self) {
+        if self.armed {
+            self.app.metrics.request(&self.model, self.api, "cancelled", Duration::ZERO);
+        }
     }
 }
 
