@@ -23,6 +23,7 @@ pub struct LoadChoices {
     pub statistics: Option<PathBuf>,
     /// CogACT: a `tokenizer.json` when the checkpoint has none (the official repos ship none).
     pub tokenizer: Option<PathBuf>,
+    pub device: candle_core::Device,
 }
 
 /// The family key of a checkpoint: its `model_type`, or `cogact` for CogACT's config
@@ -44,6 +45,7 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
             let d = OftOptions::default();
             let opts = OftOptions {
                 dtype: choices.dtype,
+                device: choices.device.clone(),
                 unnorm_key: choices.unnorm_key.clone(),
                 num_images: choices.num_images.unwrap_or(d.num_images),
                 center_crop: choices.center_crop.unwrap_or(d.center_crop),
@@ -56,6 +58,7 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
         "llava_qwen" => {
             let opts = LlavaOptions {
                 dtype: choices.dtype,
+                device: choices.device.clone(),
                 statistics: choices.statistics.clone(),
                 default_uaor: choices.default_uaor.clone(),
                 ..LlavaOptions::default()
@@ -65,6 +68,7 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
         "cogact" => {
             let opts = CogactOptions {
                 dtype: choices.dtype,
+                device: choices.device.clone(),
                 unnorm_key: choices.unnorm_key.clone(),
                 tokenizer: choices.tokenizer.clone(),
                 default_uaor: choices.default_uaor.clone(),

@@ -12,7 +12,7 @@ use crate::load::{load_policy, LoadChoices};
 /// Resolves, checks and loads `cfg`; `stage` reports progress for `/readyz`.
 pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn Policy>> {
     let name = cfg.name.as_str();
-    check_device(&cfg.device)?;
+    let device = device_of(&cfg.device)?;
     check_family(cfg.family)?;
     stage("resolving checkpoint");
     let t = Instant::now();
@@ -30,6 +30,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         libero_gripper: false,
         statistics: None,
         tokenizer: None,
+        device,
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
     let policy = load_policy(spec, &choices)?;
@@ -47,18 +48,19 @@ fn resolve(cfg: &ModelConfig) -> anyhow::Result<PathBuf> {
 }
 
 /// The loader places models on the CPU today; a GPU device fails early and clearly.
-fn check_device(device: &str) -> anyhow::Result<()> {
+/// The candle device a config names (CUDA needs a `--features cuda` build).
+fn device_of(device: &str) -> anyhow::Result<candle_core::Device> {
     match parse_device(device).map_err(anyhow::Error::msg)? {
-        DeviceName::Cpu => Ok(()),
-        DeviceName::Cuda(_) => anyhow::bail!("device `{device}`: the policy loader does not place models on CUDA yet"),
+        DeviceName::Cpu => Ok(candle_core::Device::Cpu),
+        DeviceName::Cuda(i) => candle_core::Device::new_cuda(i).map_err(|e| anyhow::anyhow!("device `{device}`: {e}")),
     }
 }
 
 /// Fails before any download for families that have no loader yet.
 fn check_family(family: Option<Family>) -> anyhow::Result<()> {
     match family {
-        None | Some(Family::OpenvlaOft) => Ok(()),
-        Some(f) => anyhow::bail!("family `{}` has no loader yet (only openvla-oft)", f.as_str()),
+        None | Some(Family::OpenvlaOft) | Some(Family::Cogact) | Some(Family::LlavaVla) => Ok(()),
+        Some(f) => anyhow::bail!("family `{}` has no loader yet (openvla-oft, cogact, llava-vla)", f.as_str()),
     }
 }
 

@@ -116,6 +116,7 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         libero_gripper: a.libero_gripper,
         statistics: a.statistics.clone(),
         tokenizer: a.tokenizer.clone(),
+        device: candle_core::Device::Cpu,
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;
     let policy = load_policy(checkpoint, &choices)?;
