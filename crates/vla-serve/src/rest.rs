@@ -43,7 +43,13 @@ async fn auth(State(app): State<Arc<App>>, req: Request, next: Next) -> Response
     let header = req.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
     match app.authorize(header) {
         Ok(()) => next.run(req).await,
-        Err(e) => e.into_response(),
+        Err(e) => {
+            // The body stays unread: close the connection so the client does not reuse it
+            // (a reused half-read connection surfaces as a broken pipe on the next request).
+            let mut r = e.into_response();
+            r.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
+            r
+        }
     }
 }
 
