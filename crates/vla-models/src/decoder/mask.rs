@@ -108,6 +108,26 @@ impl AttentionMask {
     }
 }
 
+/// Right-pads per-sample sequences `[L_i, d]` with zeros into one `[B, max L, d]` batch and
+/// marks the padding keys in `mask` (left as is when all lengths agree).
+pub fn pad_batch(seqs: &[&Tensor], mask: AttentionMask) -> Result<(Tensor, AttentionMask)> {
+    let lens = seqs.iter().map(|s| s.dim(0)).collect::<candle_core::Result<Vec<_>>>()?;
+    let max = lens.iter().copied().max().unwrap_or(0);
+    let padded = seqs
+        .iter()
+        .zip(&lens)
+        .map(|(s, &n)| {
+            if n == max {
+                return Ok((*s).clone());
+            }
+            let pad = Tensor::zeros((max - n, s.dim(1)?), s.dtype(), s.device())?;
+            Ok(Tensor::cat(&[*s, &pad], 0)?)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mask = if lens.iter().any(|&n| n != max) { mask.with_valid_lengths(&lens, max) } else { mask };
+    Ok((Tensor::stack(&padded, 0)?, mask))
+}
+
 /// Keys and values of every layer, `[B, kv_heads, T, head_dim]`, for autoregressive
 /// decoding and for π0's prefix reuse (another decoder may read it).
 #[derive(Clone, Debug, Default)]

@@ -16,7 +16,7 @@ use uaor::{Controller, Site};
 
 pub use config::{Activation, Arch, DecoderConfig};
 pub use layers::{Attention, DecoderLayer, Mlp, RmsNorm, Rotary};
-pub use mask::{AttentionMask, KvCache, MaskKind};
+pub use mask::{pad_batch, AttentionMask, KvCache, MaskKind};
 
 use crate::{Error, Result};
 

@@ -24,7 +24,7 @@ use crate::checkpoint::{
     find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, Weights, INDEX_FILE,
     SINGLE_FILE,
 };
-use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
+use crate::decoder::{pad_batch, AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
 use crate::heads::{Dit, DitConfig, SamplerKind, SamplingConfig, SamplingPlan};
 use crate::image::{resize_bicubic_pil, RgbImage};
 use crate::normalize::{action_bounds, unnormalize_q01_q99_with_eps};
@@ -395,23 +395,10 @@ impl CogAct {
         Ok(Assembled { embeds, len, patches, text: emb.narrow(0, 1, n - 2)? })
     }
 
-    /// Right-pads to one length under a causal mask (padding keys masked out).
+    /// Right-pads the sequences to one length under a causal mask (padding keys masked).
     fn pad(&self, seqs: &[Assembled]) -> Result<(Tensor, AttentionMask)> {
-        let max = seqs.iter().map(|s| s.len).max().unwrap_or(0);
-        let d = self.decoder.config().hidden_size;
-        let padded = seqs
-            .iter()
-            .map(|s| match max - s.len {
-                0 => Ok(s.embeds.clone()),
-                extra => Ok(Tensor::cat(&[&s.embeds, &Tensor::zeros((extra, d), self.opts.dtype, &self.opts.device)?], 0)?),
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let mut mask = AttentionMask::causal();
-        if seqs.iter().any(|s| s.len != max) {
-            let lens: Vec<usize> = seqs.iter().map(|s| s.len).collect();
-            mask = mask.with_valid_lengths(&lens, max);
-        }
-        Ok((Tensor::stack(&padded, 0)?, mask))
+        let embeds: Vec<&Tensor> = seqs.iter().map(|s| &s.embeds).collect();
+        pad_batch(&embeds, AttentionMask::causal())
     }
 
     /// Memory = the projected patches (plus the prompt if a request selects it); entropy on the

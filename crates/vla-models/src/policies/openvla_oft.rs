@@ -12,7 +12,7 @@ use uaor::{Controller, SampleRequest};
 
 use super::{Observation, Policy, PolicyInfo, PolicyTrace, Prediction, PredictOptions};
 use crate::checkpoint::{find_oft_head, load_state_dict, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, Weights};
-use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
+use crate::decoder::{pad_batch, AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
 use crate::heads::MlpResNetHead;
 use crate::image::{prepare, RgbImage};
 use crate::normalize::{action_bounds, normalize_bounds_q01_q99, unnormalize_bounds_q01_q99};
@@ -329,26 +329,10 @@ impl OpenVlaOft {
         Ok(Assembled { embeds, len, memory_parts: (vision, proprio, text) })
     }
 
-    /// Right-pads the sequences to one length; returns the batch and its mask.
+    /// Right-pads the sequences to one length under a bidirectional mask (padding keys masked).
     fn pad(&self, seqs: &[Assembled]) -> Result<(Tensor, AttentionMask)> {
-        let max = seqs.iter().map(|s| s.len).max().unwrap_or(0);
-        let d = self.decoder.config().hidden_size;
-        let padded = seqs
-            .iter()
-            .map(|s| {
-                if s.len == max {
-                    return Ok(s.embeds.clone());
-                }
-                let pad = Tensor::zeros((max - s.len, d), self.opts.dtype, &self.opts.device)?;
-                Ok(Tensor::cat(&[&s.embeds, &pad], 0)?)
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let mut mask = AttentionMask::bidirectional();
-        if seqs.iter().any(|s| s.len != max) {
-            let lens: Vec<usize> = seqs.iter().map(|s| s.len).collect();
-            mask = mask.with_valid_lengths(&lens, max);
-        }
-        Ok((Tensor::stack(&padded, 0)?, mask))
+        let embeds: Vec<&Tensor> = seqs.iter().map(|s| &s.embeds).collect();
+        pad_batch(&embeds, AttentionMask::bidirectional())
     }
 
     fn uaor_samples(&self, seqs: &[Assembled], batch: &[(Observation, PredictOptions)]) -> Result<Vec<UaorSample>> {
