@@ -235,7 +235,8 @@ async fn predict_cli_over_grpc_prints_what_offline_prints() {
                 cmd.arg("predict").args(&mode).args(&common).args(&extra).env("RUST_LOG", "error");
                 cmd.output().unwrap()
             };
-            let offline = run(vec!["--checkpoint".into(), s.demo_checkpoint().display().to_string()]);
+            // The server sends only actions inside the declared bounds (clipped by default).
+            let offline = run(vec!["--checkpoint".into(), s.demo_checkpoint().display().to_string(), "--action-safety".into(), "clip".into()]);
             let remote = run(vec!["--server".into(), s.grpc.clone()]);
             assert!(offline.status.success() && remote.status.success(), "{}\n{}", String::from_utf8_lossy(&offline.stderr), String::from_utf8_lossy(&remote.stderr));
             assert!(!offline.stdout.is_empty());

@@ -30,6 +30,7 @@ pub struct RemoteArgs {
 
 pub fn run(a: &PredictArgs, r: &RemoteArgs, server: &str) -> anyhow::Result<()> {
     anyhow::ensure!(a.unnorm_key.is_none(), "--unnorm-key is set in the server's config, not per request");
+    anyhow::ensure!(a.action_safety.is_none(), "--action-safety is set in the server's config (`action_safety`), not per request");
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let pred = runtime.block_on(remote(a, r, server))?;
     crate::predict::print(&pred, a.json)

@@ -8,6 +8,7 @@ use std::path::Path;
 use serde::Deserialize;
 
 use crate::overrides::{describe_param_error, UaorOverrides};
+use crate::safety::ActionSafety;
 
 /// The checkpoint spec of the built-in demo policy (synthesized, random weights).
 pub const DEMO_CHECKPOINT: &str = "builtin:demo";
@@ -125,6 +126,10 @@ pub struct ModelConfig {
     /// The model's default UaOR settings; absent = on with the spec defaults.
     #[serde(default)]
     pub uaor: UaorOverrides,
+    /// Finite actions outside the checkpoint's declared bounds: `clip` (default) or `refuse`.
+    /// Non-finite actions are always refused.
+    #[serde(default)]
+    pub action_safety: ActionSafety,
 }
 
 fn default_device() -> String {
@@ -173,6 +178,7 @@ impl Config {
                 center_crop: None,
                 num_images: Some(2),
                 uaor: UaorOverrides::default(),
+                action_safety: ActionSafety::Clip,
             }],
         }
     }

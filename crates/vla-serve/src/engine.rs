@@ -51,6 +51,8 @@ pub struct Reply {
     pub queue: Duration,
     pub compute: Duration,
     pub batch_size: usize,
+    /// Action values clamped into the declared bounds (`action_safety = "clip"`).
+    pub clipped: usize,
 }
 
 struct Job {
@@ -207,6 +209,11 @@ impl Worker {
                 return;
             }
         };
+        if let Err(msg) = crate::safety::check_bounds(policy.info()) {
+            tracing::error!(model = %self.cfg.name, error = %msg, "model cannot be served safely");
+            self.handle.set_state(ModelState::Failed(msg));
+            return;
+        }
         self.handle.set_state(ModelState::Ready(Arc::new(policy.info().clone())));
         let mut batcher = Batcher { rx, pending: VecDeque::new(), limits: self.limits.clone() };
         while let Some(batch) = batcher.next() {
@@ -255,45 +262,57 @@ impl Worker {
         self.metrics.batch(&self.cfg.name, inputs.len(), &queue, compute);
         let n = inputs.len();
         for ((reply, want_trace, queue), result) in waiting.into_iter().zip(results) {
-            let answer = result.map(|mut prediction| {
+            // The one gate every family's answer passes: finite, in bounds, or not sent.
+            let answer = result.and_then(|mut prediction| {
+                let clipped = crate::safety::enforce(self.cfg.action_safety, policy.info(), &mut prediction.actions).inspect_err(|e| {
+                    tracing::error!(model = %self.cfg.name, error = %e, "unsafe actions refused");
+                    self.metrics.unsafe_actions(&self.cfg.name, "refused", 1);
+                })?;
+                self.metrics.unsafe_actions(&self.cfg.name, "clipped", clipped);
+                Ok((prediction, clipped))
+            });
+            let answer = answer.map(|(mut prediction, clipped)| {
                 if let Some(t) = &prediction.trace {
                     self.metrics.trace(&self.cfg.name, t);
                 }
                 if !want_trace {
                     prediction.trace = None;
                 }
-                Reply { prediction, queue, compute, batch_size: n }
+                Reply { prediction, queue, compute, batch_size: n, clipped }
             });
             let _ = reply.send(answer);
         }
     }
 }
 
-/// Runs the batch; if it fails on bad input, each sample alone, so one bad request cannot
-/// fail its batch-mates.
+/// Runs the batch; if it fails (bad input, a panic), each sample alone, so one bad request
+/// cannot fail its batch-mates.
 fn predict_isolated(policy: &dyn Policy, inputs: &[(Observation, PredictOptions)]) -> Vec<ServeResult<Prediction>> {
     match guarded_predict(policy, inputs) {
         Ok(preds) => preds.into_iter().map(Ok).collect(),
-        Err(e) if inputs.len() > 1 && e.code == Code::InvalidArgument => {
+        Err(_) if inputs.len() > 1 => {
             inputs.chunks(1).map(|one| guarded_predict(policy, one).and_then(|mut p| p.pop().ok_or_else(|| ServeError::internal("no prediction")))).collect()
         }
         Err(e) => inputs.iter().map(|_| Err(e.clone())).collect(),
     }
 }
 
-/// `predict` with panics turned into internal errors and the answer's shape checked.
+/// `predict` with panics turned into internal errors and one answer per input checked
+/// (each answer's values are checked by `safety::enforce`).
 fn guarded_predict(policy: &dyn Policy, inputs: &[(Observation, PredictOptions)]) -> ServeResult<Vec<Prediction>> {
-    let out = catch_unwind(AssertUnwindSafe(|| policy.predict(inputs))).map_err(|p| {
+    let out = catch_unwind(AssertUnwindSafe(|| {
+        #[cfg(feature = "fault-injection")]
+        crate::fault::before_predict(inputs);
+        policy.predict(inputs)
+    }))
+    .map_err(|p| {
         let msg = p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_default();
         tracing::error!(panic = %msg, "the model panicked; the engine keeps serving");
         ServeError::internal(format!("the model panicked: {msg}"))
     })?;
     let preds = out.map_err(ServeError::from)?;
-    let info = policy.info();
-    let well_formed = preds.len() == inputs.len()
-        && preds.iter().all(|p| p.actions.len() == info.horizon && p.actions.iter().all(|r| r.len() == info.action_dim && r.iter().all(|v| v.is_finite())));
-    if !well_formed {
-        return Err(ServeError::internal("the model returned malformed or non-finite actions; nothing is sent"));
+    if preds.len() != inputs.len() {
+        return Err(ServeError::internal(format!("the model returned {} answers for {} requests; nothing is sent", preds.len(), inputs.len())));
     }
     Ok(preds)
 }

@@ -173,6 +173,7 @@ pub fn chunk(a: &Answer, timestep: u64, timestamp: f64) -> pb::ActionChunk {
             total_ms: t.total_ms,
             batch_size: t.batch_size as u32,
         }),
+        clipped: a.clipped as u32,
     }
 }
 
@@ -264,7 +265,12 @@ impl PolicyService for GrpcService {
         let out = async_stream(move |tx| async move {
             while let Some(next) = inbound.next().await {
                 let result = match next {
-                    Ok(obs) => session_step(&app, obs).await,
+                    // A client that hangs up mid-frame drops the frame's job: the engine skips
+                    // a job nobody awaits.
+                    Ok(obs) => tokio::select! {
+                        r = session_step(&app, obs) => r,
+                        _ = tx.closed() => break,
+                    },
                     Err(status) => Err(status),
                 };
                 let failed = result.is_err();

@@ -10,6 +10,8 @@ mod decode;
 mod demo;
 mod engine;
 mod error;
+#[cfg(feature = "fault-injection")]
+mod fault;
 mod grpc;
 mod load;
 mod loader;
@@ -18,6 +20,7 @@ mod overrides;
 mod predict;
 mod request;
 mod rest;
+mod safety;
 mod serve;
 mod service;
 mod synth;

@@ -56,6 +56,8 @@ struct Inner {
     /// model → forwards with UaOR traced.
     uaor_samples: BTreeMap<String, u64>,
     dropped: BTreeMap<(String, &'static str), u64>,
+    /// (model, outcome) → action values clipped, or chunks refused, by the safety gate.
+    unsafe_actions: BTreeMap<(String, &'static str), u64>,
 }
 
 #[derive(Default)]
@@ -98,6 +100,11 @@ impl Metrics {
         *self.lock().dropped.entry((model.into(), reason)).or_default() += 1;
     }
 
+    /// The safety gate's work: `clipped` values or `refused` chunks.
+    pub fn unsafe_actions(&self, model: &str, outcome: &'static str, n: usize) {
+        *self.lock().unsafe_actions.entry((model.into(), outcome)).or_default() += n as u64;
+    }
+
     pub fn trace(&self, model: &str, trace: &PolicyTrace) {
         let layers: Vec<_> = match trace {
             PolicyTrace::Single(t) => t.layers.iter().collect(),
@@ -133,6 +140,10 @@ impl Metrics {
         out.push_str("# HELP vla_dropped_total Requests skipped before compute (caller gone, deadline passed).\n# TYPE vla_dropped_total counter\n");
         for ((model, reason), n) in &m.dropped {
             let _ = writeln!(out, "vla_dropped_total{{model=\"{}\",reason=\"{reason}\"}} {n}", escape(model));
+        }
+        out.push_str("# HELP vla_unsafe_actions_total Action values clipped into the declared bounds, and chunks refused.\n# TYPE vla_unsafe_actions_total counter\n");
+        for ((model, outcome), n) in &m.unsafe_actions {
+            let _ = writeln!(out, "vla_unsafe_actions_total{{model=\"{}\",outcome=\"{outcome}\"}} {n}", escape(model));
         }
         out.push_str("# HELP vla_uaor_samples_total Samples run with UaOR on.\n# TYPE vla_uaor_samples_total counter\n");
         for (model, n) in &m.uaor_samples {

@@ -66,6 +66,10 @@ pub struct PredictArgs {
     pub(crate) trace: bool,
     #[arg(long)]
     pub(crate) json: bool,
+    /// Pass the chunk through the server's safety gate (finite, inside the checkpoint's
+    /// declared bounds): `clip` or `refuse`. Without it the model's raw output is printed.
+    #[arg(long, value_enum)]
+    pub(crate) action_safety: Option<crate::safety::ActionSafety>,
 }
 
 impl PredictArgs {
@@ -131,7 +135,10 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         guidance: a.guidance,
     };
     let mut out = policy.predict(&[(obs, opts)])?;
-    let pred = out.pop().context("the policy returned no prediction")?;
+    let mut pred = out.pop().context("the policy returned no prediction")?;
+    if let Some(s) = a.action_safety {
+        crate::safety::enforce(s, policy.info(), &mut pred.actions)?;
+    }
     print(&pred, a.json)
 }
 

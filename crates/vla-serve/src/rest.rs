@@ -164,6 +164,7 @@ fn answer_json(a: &Answer) -> Value {
         "shape": [p.actions.len(), a.info.action_dim],
         "timing_ms": {"queue": t.queue_ms, "preprocess": t.preprocess_ms, "model": t.model_ms, "total": t.total_ms},
         "batch_size": t.batch_size,
+        "clipped": a.clipped,
     });
     if let Some(trace) = &p.trace {
         body["trace"] = serde_json::to_value(trace).unwrap_or(Value::Null);

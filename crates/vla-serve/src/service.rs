@@ -34,6 +34,8 @@ pub struct Answer {
     pub info: Arc<PolicyInfo>,
     pub prediction: Prediction,
     pub timing: Timing,
+    /// Action values the safety gate clamped into the declared bounds.
+    pub clipped: usize,
 }
 
 fn ms(d: Duration) -> f64 {
@@ -97,7 +99,7 @@ impl App {
             total_ms: ms(start.elapsed()),
             batch_size: reply.batch_size,
         };
-        Ok(Answer { model: handle.name.clone(), info, prediction: reply.prediction, timing })
+        Ok(Answer { model: handle.name.clone(), info, prediction: reply.prediction, timing, clipped: reply.clipped })
     }
 }
 
