@@ -1,6 +1,7 @@
 //! Images as policies take them, and the OpenVLA-style pixel preprocessing: TensorFlow's
 //! antialiased Lanczos-3 resize and the 90 %-area centre crop (`crop_and_resize`, bilinear);
-//! Pillow's bicubic resize for the torchvision/timm pipelines (CogACT).
+//! Pillow's bicubic resize for the torchvision/timm pipelines (CogACT); Pillow's bilinear and
+//! openpi's resize-with-pad (π0).
 
 use crate::{Error, Result};
 
@@ -122,12 +123,28 @@ fn pil_bicubic(x: f64) -> f64 {
     }
 }
 
+/// Pillow's bilinear (triangle) kernel, support 1.
+fn pil_triangle(x: f64) -> f64 {
+    let x = x.abs();
+    if x < 1.0 { 1.0 - x } else { 0.0 }
+}
+
+/// A Pillow resampling filter: kernel and support.
+#[derive(Clone, Copy)]
+struct PilKernel {
+    f: fn(f64) -> f64,
+    support: f64,
+}
+
+const BICUBIC: PilKernel = PilKernel { f: pil_bicubic, support: 2.0 };
+const BILINEAR: PilKernel = PilKernel { f: pil_triangle, support: 1.0 };
+
 /// Per output index: first input index and fixed-point weights, as Pillow's
 /// `precompute_coeffs` + `normalize_coeffs_8bpc` (the support widens by the scale when shrinking).
-fn pil_taps(input: usize, output: usize) -> Vec<(usize, Vec<i64>)> {
+fn pil_taps(input: usize, output: usize, kernel: PilKernel) -> Vec<(usize, Vec<i64>)> {
     let scale = input as f64 / output as f64;
     let filterscale = scale.max(1.0);
-    let support = 2.0 * filterscale;
+    let support = kernel.support * filterscale;
     let ss = 1.0 / filterscale;
     let one = (1i64 << PIL_PRECISION_BITS) as f64;
     (0..output)
@@ -136,7 +153,7 @@ fn pil_taps(input: usize, output: usize) -> Vec<(usize, Vec<i64>)> {
             // C casts truncate toward zero; negative starts clamp to 0 either way.
             let lo = ((center - support + 0.5) as i64).max(0) as usize;
             let hi = ((center + support + 0.5) as i64).min(input as i64) as usize;
-            let w: Vec<f64> = (lo..hi).map(|j| pil_bicubic((j as f64 - center + 0.5) * ss)).collect();
+            let w: Vec<f64> = (lo..hi).map(|j| (kernel.f)((j as f64 - center + 0.5) * ss)).collect();
             let sum: f64 = w.iter().sum();
             let fixed = w
                 .iter()
@@ -179,15 +196,45 @@ fn pil_pass(src: &[u8], (w, h): (usize, usize), taps: &[(usize, Vec<i64>)], hori
 /// (what torchvision's `Resize` does to a PIL image): horizontal pass to u8, then vertical;
 /// a pass whose size does not change is skipped.
 pub fn resize_bicubic_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
+    resize_pil(img, out_w, out_h, BICUBIC)
+}
+
+/// As [`resize_bicubic_pil`] with Pillow's `BILINEAR` filter.
+pub fn resize_bilinear_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
+    resize_pil(img, out_w, out_h, BILINEAR)
+}
+
+fn resize_pil(img: &RgbImage, out_w: usize, out_h: usize, kernel: PilKernel) -> RgbImage {
     let (w, h) = (img.width, img.height);
     let mut data = img.data.clone();
     if out_w != w {
-        data = pil_pass(&data, (w, h), &pil_taps(w, out_w), true);
+        data = pil_pass(&data, (w, h), &pil_taps(w, out_w, kernel), true);
     }
     if out_h != h {
-        data = pil_pass(&data, (out_w, h), &pil_taps(h, out_h), false);
+        data = pil_pass(&data, (out_w, h), &pil_taps(h, out_h, kernel), false);
     }
     RgbImage { width: out_w, height: out_h, data }
+}
+
+/// openpi's `resize_with_pad` on uint8 images: keep the aspect ratio (sides truncated), Pillow
+/// bilinear, centred on a black `size x size` canvas; an image already that size is returned as is.
+pub fn resize_with_pad(img: &RgbImage, size: usize) -> RgbImage {
+    let (w, h) = (img.width, img.height);
+    if w == size && h == size {
+        return img.clone();
+    }
+    let ratio = (w as f64 / size as f64).max(h as f64 / size as f64);
+    // Python's int() truncation; at least one pixel so a sliver image still resizes.
+    let (rw, rh) = (((w as f64 / ratio) as usize).clamp(1, size), ((h as f64 / ratio) as usize).clamp(1, size));
+    let resized = resize_bilinear_pil(img, rw, rh);
+    let (px, py) = ((size - rw) / 2, (size - rh) / 2);
+    let mut data = vec![0u8; size * size * 3];
+    for y in 0..rh {
+        let src = &resized.data[y * rw * 3..(y + 1) * rw * 3];
+        let at = ((py + y) * size + px) * 3;
+        data[at..at + rw * 3].copy_from_slice(src);
+    }
+    RgbImage { width: size, height: size, data }
 }
 
 /// To `size x size` (resized only when it is not already), optionally centre-cropped.

@@ -153,6 +153,19 @@ impl KvCache {
         self.layers.get(layer).and_then(|l| l.as_ref())
     }
 
+    /// The cache of the samples `idx` (u32 indices into the batch), in that order.
+    pub fn select(&self, idx: &Tensor) -> Result<Self> {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| match l {
+                Some((k, v)) => Ok(Some((k.index_select(idx, 0)?, v.index_select(idx, 0)?))),
+                None => Ok(None),
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self { layers })
+    }
+
     pub fn set(&mut self, layer: usize, kv: (Tensor, Tensor)) -> Result<()> {
         let n = self.layers.len();
         let slot = self.layers.get_mut(layer).ok_or_else(|| {

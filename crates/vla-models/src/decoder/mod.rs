@@ -52,6 +52,9 @@ pub struct DecoderInput<'a> {
     /// Per-sample position ids; default `past .. past + S`.
     pub positions: Option<Vec<Vec<u32>>>,
     pub cache: Option<&'a mut KvCache>,
+    /// Keys/values every layer attends to before its own, never written (π0's action expert
+    /// reads the VLM prefix this way in every denoising step).
+    pub prefix: Option<&'a KvCache>,
     pub uaor: Option<Uaor<'a>>,
     /// Keep every layer's output (the residual stream, before the final norm).
     pub collect_layers: bool,
@@ -59,7 +62,7 @@ pub struct DecoderInput<'a> {
 
 impl<'a> DecoderInput<'a> {
     pub fn new(embeds: &'a Tensor, mask: &'a AttentionMask) -> Self {
-        Self { embeds, mask, positions: None, cache: None, uaor: None, collect_layers: false }
+        Self { embeds, mask, positions: None, cache: None, prefix: None, uaor: None, collect_layers: false }
     }
     pub fn with_positions(mut self, positions: Vec<Vec<u32>>) -> Self {
         self.positions = Some(positions);
@@ -67,6 +70,11 @@ impl<'a> DecoderInput<'a> {
     }
     pub fn with_cache(mut self, cache: &'a mut KvCache) -> Self {
         self.cache = Some(cache);
+        self
+    }
+    /// Attend to `prefix` (read-only) ahead of this forward's own keys; excludes `with_cache`.
+    pub fn with_prefix(mut self, prefix: &'a KvCache) -> Self {
+        self.prefix = Some(prefix);
         self
     }
     pub fn with_uaor(mut self, uaor: Uaor<'a>) -> Self {
@@ -193,7 +201,19 @@ impl Decoder {
 
     pub fn forward(&self, mut input: DecoderInput) -> Result<DecoderOutput> {
         let (b, s, _) = input.embeds.dims3()?;
-        let past = input.cache.as_ref().map_or(0, |c| c.seq_len());
+        if input.cache.is_some() && input.prefix.is_some() {
+            return Err(Error::Config("a forward takes either a KV cache or a read-only prefix, not both".into()));
+        }
+        if let Some(p) = input.prefix {
+            if p.num_layers() != self.layers.len() {
+                return Err(Error::Config(format!("prefix cache has {} layers, this decoder {}", p.num_layers(), self.layers.len())));
+            }
+        }
+        let past = match (&input.cache, input.prefix) {
+            (Some(c), _) => c.seq_len(),
+            (None, Some(p)) => p.seq_len(),
+            (None, None) => 0,
+        };
         let positions = match input.positions.take() {
             Some(p) => p,
             None => vec![(past as u32..(past + s) as u32).collect(); b],
@@ -213,7 +233,10 @@ impl Decoder {
         let mut x = input.embeds.clone();
         let mut collected = Vec::new();
         for l in 0..self.layers.len() {
-            let past_kv = input.cache.as_ref().and_then(|c| c.get(l)).cloned();
+            let past_kv = match input.prefix {
+                Some(p) => p.get(l).cloned(),
+                None => input.cache.as_ref().and_then(|c| c.get(l)).cloned(),
+            };
             let (out, kv) = self.layer_step(l, &x, past_kv.as_ref(), &ctx, uaor.as_mut())?;
             if let Some(cache) = input.cache.as_mut() {
                 cache.set(l, kv)?;

@@ -149,9 +149,17 @@ pub struct SiglipHf {
     patch: Conv2d,
     pos: Tensor,
     layers: Vec<EncoderLayer>,
+    post_layernorm: Option<LayerNorm>,
 }
 
 impl SiglipHf {
+    /// All configured layers and `post_layernorm`: HF's `last_hidden_state`.
+    pub fn with_post_layernorm(cfg: &SiglipVisionConfig, vb: VarBuilder) -> Result<Self> {
+        let mut tower = Self::new(cfg, cfg.num_hidden_layers, vb.clone())?;
+        tower.post_layernorm = Some(layer_norm(cfg.hidden_size, cfg.layer_norm_eps, vb.pp("post_layernorm"))?);
+        Ok(tower)
+    }
+
     /// Loads `num_layers` encoder layers under `vb` (at `vision_model`).
     pub fn new(cfg: &SiglipVisionConfig, num_layers: usize, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
@@ -165,7 +173,7 @@ impl SiglipHf {
         let patch = Conv2d::new(get(&pe, &[d, 3, p, p], "weight")?, Some(get(&pe, &[d], "bias")?), conv_cfg);
         let pos = get(&e.pp("position_embedding"), &[cfg.num_patches(), d], "weight")?;
         let layers = (0..num_layers).map(|i| EncoderLayer::new(cfg, vb.pp(format!("encoder.layers.{i}")))).collect::<Result<_>>()?;
-        Ok(Self { cfg: cfg.clone(), patch, pos, layers })
+        Ok(Self { cfg: cfg.clone(), patch, pos, layers, post_layernorm: None })
     }
 
     pub fn config(&self) -> &SiglipVisionConfig {
@@ -176,7 +184,8 @@ impl SiglipHf {
         self.layers.len()
     }
 
-    /// `[B, 3, S, S]` → the last loaded layer's output `[B, num_patches, hidden]`.
+    /// `[B, 3, S, S]` → the last loaded layer's output `[B, num_patches, hidden]` (post-normed
+    /// when built with `with_post_layernorm`).
     pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
         let s = self.cfg.image_size;
         if pixels.dims().len() != 4 || pixels.dims()[1..] != [3, s, s] {
@@ -187,6 +196,9 @@ impl SiglipHf {
         for layer in &self.layers {
             x = layer.forward(&x)?;
         }
-        Ok(x)
+        match &self.post_layernorm {
+            Some(norm) => Ok(norm.forward(&x)?),
+            None => Ok(x),
+        }
     }
 }
