@@ -1,9 +1,12 @@
 //! The offline `vla-serve predict` contract, driven through the real binary on the
 //! official-layout fixture checkpoint and on a freshly synthesized one.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use common::max_rel;
 use serde_json::Value;
 
 fn bin() -> &'static str {
@@ -40,14 +43,6 @@ fn json_of(out: &Output) -> Value {
 fn expected_case(name: &str) -> Value {
     let exp: Value = serde_json::from_str(&std::fs::read_to_string(fixtures().join("expected.json")).unwrap()).unwrap();
     exp["observations"][0]["cases"].as_array().unwrap().iter().find(|c| c["name"] == name).unwrap().clone()
-}
-
-fn max_rel(a: &Value, b: &Value) -> f64 {
-    let flat = |v: &Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect() };
-    let (a, b) = (flat(a), flat(b));
-    assert_eq!(a.len(), b.len());
-    let scale = b.iter().fold(0f64, |m, v| m.max(v.abs()));
-    a.iter().zip(&b).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / scale
 }
 
 #[test]

@@ -80,6 +80,10 @@ fn observation(a: &PredictArgs, r: &RemoteArgs) -> anyhow::Result<pb::Observatio
         trace: a.trace,
         seed: a.seed,
         center_crop: a.no_center_crop.then_some(false),
+        // The server checks the shape against the model's.
+        noise: a.noise.as_deref().map(crate::predict::read_npy_f32).transpose()?.map(|(_, v)| v).unwrap_or_default(),
+        steps: a.steps.map(u32::try_from).transpose().context("--steps")?,
+        guidance: a.guidance,
         ..Default::default()
     })
 }

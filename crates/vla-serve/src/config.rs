@@ -130,6 +130,30 @@ pub struct ModelConfig {
     /// Non-finite actions are always refused.
     #[serde(default)]
     pub action_safety: ActionSafety,
+    /// A `tokenizer.json`, a directory holding one, or `hf://org/repo`, for checkpoints that
+    /// ship none (CogACT's official repos); absent = the checkpoint's own.
+    pub tokenizer: Option<String>,
+    /// LLaVA-VLA: CALVIN's `statistics.yaml`, a directory holding one, or `hf://org/repo`
+    /// (the official checkpoint ships none); absent = the checkpoint's own.
+    pub statistics: Option<String>,
+    /// Per-session adaptive action ensemble (CogACT on SIMPLER); absent = off.
+    pub ensemble: Option<EnsembleConfig>,
+}
+
+/// SimplerEnv's adaptive ensemble: each Session step also carries the weighted average of
+/// the current step's predictions from the last `horizon` chunks.
+#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnsembleConfig {
+    /// Chunks kept (SimplerEnv: 7 on WidowX/Bridge, 2 on the Google robot).
+    pub horizon: usize,
+    /// Weight sharpness: `exp(alpha * cosine similarity)` (SimplerEnv: 0.1).
+    #[serde(default = "default_ensemble_alpha")]
+    pub alpha: f64,
+}
+
+fn default_ensemble_alpha() -> f64 {
+    0.1
 }
 
 fn default_device() -> String {
@@ -179,6 +203,9 @@ impl Config {
                 num_images: Some(2),
                 uaor: UaorOverrides::default(),
                 action_safety: ActionSafety::Clip,
+                tokenizer: None,
+                statistics: None,
+                ensemble: None,
             }],
         }
     }
@@ -221,6 +248,11 @@ impl Config {
             parse_device(&m.device).map_err(|e| format!("key `{key}.device`: {e}"))?;
             if m.num_images == Some(0) {
                 return Err(format!("key `{key}.num_images`: must be at least 1"));
+            }
+            if let Some(e) = m.ensemble {
+                if e.horizon == 0 || !e.alpha.is_finite() {
+                    return Err(format!("key `{key}.ensemble`: horizon {} must be >= 1 and alpha {} finite", e.horizon, e.alpha));
+                }
             }
             m.default_uaor().map_err(|e| format!("key `{}`", describe_param_error(&format!("{key}.uaor"), e)))?;
         }

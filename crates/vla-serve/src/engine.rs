@@ -69,6 +69,8 @@ struct Job {
 /// A served model as handlers see it.
 pub struct ModelHandle {
     pub name: String,
+    /// Sessions on this model also answer the adaptive ensemble of recent chunks.
+    pub ensemble: Option<crate::config::EnsembleConfig>,
     state: RwLock<ModelState>,
     /// `None` once shutting down: new jobs are refused.
     tx: Mutex<Option<Sender<Job>>>,
@@ -139,6 +141,7 @@ impl Engine {
             let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue_depth);
             let handle = Arc::new(ModelHandle {
                 name: m.name.clone(),
+                ensemble: m.ensemble,
                 state: RwLock::new(ModelState::Loading { stage: "queued".into() }),
                 tx: Mutex::new(Some(tx)),
             });

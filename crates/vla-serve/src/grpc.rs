@@ -8,6 +8,9 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 use vla_models::policies::{PolicyInfo, PolicyTrace};
 
+use vla_models::policies::cogact::AdaptiveEnsembler;
+
+use crate::config::EnsembleConfig;
 use crate::engine::ModelState;
 use crate::error::{ServeError, ServeResult};
 use crate::overrides::{MemoryOverride, TriggerName, UaorOverrides};
@@ -141,6 +144,9 @@ pub fn observation(o: pb::Observation) -> ServeResult<(String, RequestInput)> {
         trace: o.trace,
         seed: o.seed,
         center_crop: o.center_crop,
+        noise: o.noise,
+        steps: o.steps,
+        guidance: o.guidance,
     };
     Ok((o.model, input))
 }
@@ -174,6 +180,7 @@ pub fn chunk(a: &Answer, timestep: u64, timestamp: f64) -> pb::ActionChunk {
             batch_size: t.batch_size as u32,
         }),
         clipped: a.clipped as u32,
+        ensembled_action: vec![],
     }
 }
 
@@ -231,6 +238,12 @@ fn ready_info(name: &str, info: &PolicyInfo) -> pb::ModelInfo {
         default_uaor: Some(params(info.default_uaor.as_ref())),
         action_low: info.action_low.clone(),
         action_high: info.action_high.clone(),
+        sampling: info.sampling.as_ref().map(|s| pb::SamplingInfo {
+            noise_shape: s.noise_shape.iter().map(|&n| n as u32).collect(),
+            default_steps: s.default_steps as u32,
+            max_steps: s.max_steps as u32,
+            default_guidance: s.default_guidance,
+        }),
     }
 }
 
@@ -263,12 +276,13 @@ impl PolicyService for GrpcService {
         let app = self.app.clone();
         // In order, one at a time: a control loop waits for each chunk before the next frame.
         let out = async_stream(move |tx| async move {
+            let mut ensemble = SessionEnsemble::default();
             while let Some(next) = inbound.next().await {
                 let result = match next {
                     // A client that hangs up mid-frame drops the frame's job: the engine skips
                     // a job nobody awaits.
                     Ok(obs) => tokio::select! {
-                        r = session_step(&app, obs) => r,
+                        r = session_step(&app, obs, &mut ensemble) => r,
                         _ = tx.closed() => break,
                     },
                     Err(status) => Err(status),
@@ -296,11 +310,35 @@ impl PolicyService for GrpcService {
 
 /// One frame of a session; the stream's `grpc-timeout` bounds the whole session, so each
 /// frame gets the configured default deadline.
-async fn session_step(app: &App, obs: pb::Observation) -> Result<pb::ActionChunk, Status> {
+async fn session_step(app: &App, obs: pb::Observation, ensemble: &mut SessionEnsemble) -> Result<pb::ActionChunk, Status> {
     let (timestep, timestamp) = (obs.timestep, obs.timestamp);
     let (model, input) = observation(obs)?;
     let answer = app.predict(Some(&model), input, None, "grpc_session").await?;
-    Ok(chunk(&answer, timestep, timestamp))
+    let mut c = chunk(&answer, timestep, timestamp);
+    if let Some(cfg) = app.engine.get(Some(&answer.model))?.ensemble {
+        c.ensembled_action = ensemble.push(&answer.model, cfg, timestep, answer.prediction.actions.clone())?;
+    }
+    Ok(c)
+}
+
+/// A session's adaptive ensemble: the recent chunks of the model it last served.
+#[derive(Default)]
+struct SessionEnsemble {
+    state: Option<(String, AdaptiveEnsembler)>,
+}
+
+impl SessionEnsemble {
+    /// Adds a chunk and returns the action to execute now. A new model or timestep 0 starts
+    /// over: chunks of another episode must not be averaged in.
+    fn push(&mut self, model: &str, cfg: EnsembleConfig, timestep: u64, chunk: Vec<Vec<f64>>) -> ServeResult<Vec<f64>> {
+        let fresh = timestep == 0 || self.state.as_ref().is_none_or(|(m, _)| m != model);
+        if fresh {
+            let e = AdaptiveEnsembler::new(cfg.horizon, cfg.alpha).map_err(|e| ServeError::internal(e.to_string()))?;
+            self.state = Some((model.to_string(), e));
+        }
+        let (_, e) = self.state.as_mut().ok_or_else(|| ServeError::internal("no ensemble state"))?;
+        e.push(chunk).map_err(ServeError::from)
+    }
 }
 
 /// A stream fed by a spawned task; the task ends when the client stops reading.

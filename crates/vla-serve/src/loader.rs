@@ -28,8 +28,8 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         center_crop: cfg.center_crop,
         default_uaor: cfg.default_uaor()?,
         libero_gripper: false,
-        statistics: None,
-        tokenizer: None,
+        statistics: cfg.statistics.as_deref().map(|s| side_file(cfg, "statistics", s)).transpose()?,
+        tokenizer: cfg.tokenizer.as_deref().map(|s| side_file(cfg, "tokenizer", s)).transpose()?,
         device,
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
@@ -47,7 +47,16 @@ fn resolve(cfg: &ModelConfig) -> anyhow::Result<PathBuf> {
     vla_models::checkpoint::resolve(&cfg.checkpoint).with_context(|| format!("model `{}`: checkpoint `{}`", cfg.name, cfg.checkpoint))
 }
 
-/// The loader places models on the CPU today; a GPU device fails early and clearly.
+/// A file the checkpoint lacks: a local path as given, or an `hf://` repo's snapshot dir.
+fn side_file(cfg: &ModelConfig, key: &str, spec: &str) -> anyhow::Result<PathBuf> {
+    if spec.starts_with("hf://") {
+        return vla_models::checkpoint::resolve(spec).with_context(|| format!("model `{}`: {key} `{spec}`", cfg.name));
+    }
+    let path = PathBuf::from(spec);
+    anyhow::ensure!(path.exists(), "model `{}`: {key} `{spec}` does not exist", cfg.name);
+    Ok(path)
+}
+
 /// The candle device a config names (CUDA needs a `--features cuda` build).
 fn device_of(device: &str) -> anyhow::Result<candle_core::Device> {
     match parse_device(device).map_err(anyhow::Error::msg)? {
@@ -56,11 +65,11 @@ fn device_of(device: &str) -> anyhow::Result<candle_core::Device> {
     }
 }
 
-/// Fails before any download for families that have no loader yet.
+/// Fails before any download for families that have no loader yet (today every family has
+/// one; the exhaustive match makes a new family decide here).
 fn check_family(family: Option<Family>) -> anyhow::Result<()> {
     match family {
-        None | Some(Family::OpenvlaOft) | Some(Family::Cogact) | Some(Family::LlavaVla) => Ok(()),
-        Some(f) => anyhow::bail!("family `{}` has no loader yet (openvla-oft, cogact, llava-vla)", f.as_str()),
+        None | Some(Family::OpenvlaOft | Family::Cogact | Family::LlavaVla | Family::Pi0) => Ok(()),
     }
 }
 

@@ -49,7 +49,8 @@ pub struct PredictArgs {
     /// CogACT: `tokenizer.json` to use when the checkpoint ships none.
     #[arg(long)]
     pub(crate) tokenizer: Option<PathBuf>,
-    /// Diffusion / flow heads: the initial noise, a float32 `.npy` of `[horizon, action_dim]`.
+    /// Diffusion / flow heads: the initial noise, a float32 `.npy` of the model's noise shape
+    /// (CogACT `[16, 7]`, π0 `[50, 32]`).
     #[arg(long)]
     pub(crate) noise: Option<PathBuf>,
     /// Diffusion heads: sampling steps.
@@ -162,11 +163,17 @@ pub(crate) fn print(pred: &Prediction, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--noise`: a float32 `.npy` of exactly `[horizon, action_dim]`, row-major.
-fn read_noise(path: &std::path::Path, info: &vla_models::policies::PolicyInfo) -> anyhow::Result<Vec<f32>> {
+/// `--noise`: a float32 `.npy`, returned as its shape and row-major values.
+pub(crate) fn read_npy_f32(path: &std::path::Path) -> anyhow::Result<(Vec<usize>, Vec<f32>)> {
     let t = candle_core::Tensor::read_npy(path).with_context(|| format!("--noise {}", path.display()))?;
     anyhow::ensure!(t.dtype() == candle_core::DType::F32, "--noise {}: dtype {:?}, expected float32", path.display(), t.dtype());
-    let want = [info.horizon, info.action_dim];
-    anyhow::ensure!(t.dims() == want, "--noise {}: shape {:?}, expected {:?}", path.display(), t.dims(), want);
-    Ok(t.flatten_all()?.to_vec1::<f32>()?)
+    Ok((t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?))
+}
+
+/// `--noise` checked against the model's noise shape (`[horizon, noise_dim]`).
+fn read_noise(path: &std::path::Path, info: &vla_models::policies::PolicyInfo) -> anyhow::Result<Vec<f32>> {
+    let s = info.sampling.as_ref().with_context(|| format!("--noise: a {} model has no sampling head", info.family))?;
+    let (dims, values) = read_npy_f32(path)?;
+    anyhow::ensure!(dims == s.noise_shape, "--noise {}: shape {:?}, expected {:?}", path.display(), dims, s.noise_shape);
+    Ok(values)
 }

@@ -39,16 +39,53 @@ pub struct RequestInput {
     pub trace: bool,
     pub seed: Option<u64>,
     pub center_crop: Option<bool>,
+    /// Sampling heads: the initial noise, row-major; empty = none given.
+    pub noise: Vec<f32>,
+    pub steps: Option<u32>,
+    pub guidance: Option<f32>,
 }
 
 /// Decodes and checks `input` against the model's metadata.
 pub fn decode(input: RequestInput, info: &PolicyInfo) -> ServeResult<(Observation, PredictOptions)> {
     check_instruction(&input.instruction)?;
+    let sampling = check_sampling(&input, info)?;
     let images = decode_images(&input.images, info)?;
     let proprio = check_proprio(input.proprio, info)?;
     let uaor = input.uaor.apply(info.default_uaor.as_ref(), input.seed, Some(info.num_layers))?;
     let obs = Observation { images, proprio, instruction: input.instruction };
-    Ok((obs, PredictOptions { uaor, trace: input.trace, center_crop: input.center_crop, seed: input.seed, ..Default::default() }))
+    Ok((obs, PredictOptions { uaor, trace: input.trace, center_crop: input.center_crop, seed: input.seed, ..sampling }))
+}
+
+/// The sampling knobs, checked against the model's `SamplingInfo` so a bad one fails
+/// alone rather than inside a batch. (The policy checks what only it knows, e.g. which
+/// DDIM step counts its schedule divides into.)
+fn check_sampling(input: &RequestInput, info: &PolicyInfo) -> ServeResult<PredictOptions> {
+    let Some(s) = &info.sampling else {
+        let given = [(!input.noise.is_empty(), "noise"), (input.steps.is_some(), "steps"), (input.guidance.is_some(), "guidance")];
+        return match given.iter().find(|g| g.0) {
+            Some((_, field)) => Err(ServeError::invalid(*field, format!("a {} model has no sampling head", info.family))),
+            None => Ok(PredictOptions::default()),
+        };
+    };
+    let [h, d] = s.noise_shape;
+    let noise = match input.noise.len() {
+        0 => None,
+        n if n != h * d => return Err(ServeError::invalid("noise", format!("expected {} values ([{h}, {d}]), got {n}", h * d))),
+        _ => match input.noise.iter().position(|v| !v.is_finite()) {
+            Some(i) => return Err(ServeError::invalid(format!("noise[{i}]"), "must be finite")),
+            None => Some(input.noise.clone()),
+        },
+    };
+    let steps = input.steps.map(|n| n as usize);
+    if let Some(n) = steps.filter(|n| *n == 0 || *n > s.max_steps) {
+        return Err(ServeError::invalid("steps", format!("{n} is outside 1..={}", s.max_steps)));
+    }
+    let guidance = match (input.guidance, s.default_guidance) {
+        (Some(_), None) => return Err(ServeError::invalid("guidance", "this model's head has no classifier-free guidance")),
+        (Some(g), Some(_)) if !g.is_finite() || g < 0.0 => return Err(ServeError::invalid("guidance", format!("must be finite and >= 0, got {g}"))),
+        (g, _) => g,
+    };
+    Ok(PredictOptions { noise, steps, guidance, ..Default::default() })
 }
 
 fn check_instruction(s: &str) -> ServeResult<()> {
@@ -125,6 +162,7 @@ fn check_proprio(p: Vec<f32>, info: &PolicyInfo) -> ServeResult<Option<Vec<f32>>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use vla_models::policies::SamplingInfo;
 
     fn info() -> PolicyInfo {
         PolicyInfo {
@@ -138,6 +176,7 @@ mod tests {
             default_uaor: Some(uaor::Params::default()),
             action_low: vec![-1.0; 7],
             action_high: vec![1.0; 7],
+            sampling: None,
         }
     }
 
@@ -184,6 +223,39 @@ mod tests {
         let mut r = input();
         r.uaor.alpha = Some(-0.1);
         assert_eq!(field(decode(r, &info())), Some("uaor.alpha".into()));
+    }
+
+    #[test]
+    fn sampling_knobs_are_checked_against_the_head() -> ServeResult<()> {
+        let mut r = input();
+        r.steps = Some(10);
+        assert_eq!(field(decode(r, &info())), Some("steps".into()), "a deterministic head takes no steps");
+        let mut sampled = info();
+        sampled.sampling = Some(SamplingInfo { noise_shape: [8, 7], default_steps: 10, max_steps: 100, default_guidance: Some(1.5) });
+        let mut r = input();
+        r.noise = vec![0.5; 56];
+        r.steps = Some(5);
+        r.guidance = Some(3.0);
+        let (_, o) = decode(r, &sampled)?;
+        assert_eq!((o.noise.map(|n| n.len()), o.steps, o.guidance), (Some(56), Some(5), Some(3.0)));
+        let mut r = input();
+        r.noise = vec![0.5; 55];
+        assert_eq!(field(decode(r, &sampled)), Some("noise".into()));
+        let mut r = input();
+        r.noise = vec![0.5; 56];
+        r.noise[9] = f32::INFINITY;
+        assert_eq!(field(decode(r, &sampled)), Some("noise[9]".into()));
+        let mut r = input();
+        r.steps = Some(101);
+        assert_eq!(field(decode(r, &sampled)), Some("steps".into()));
+        let mut r = input();
+        r.guidance = Some(f32::NAN);
+        assert_eq!(field(decode(r, &sampled)), Some("guidance".into()));
+        sampled.sampling = Some(SamplingInfo { noise_shape: [8, 7], default_steps: 10, max_steps: 10, default_guidance: None });
+        let mut r = input();
+        r.guidance = Some(1.0);
+        assert_eq!(field(decode(r, &sampled)), Some("guidance".into()), "no guidance on this head");
+        Ok(())
     }
 
     #[test]

@@ -66,6 +66,10 @@ pub async fn read_body(app: &App, headers: &HeaderMap, body: Body) -> ServeResul
 
 /// JSON into `T`; errors name the offending field's path.
 pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ServeResult<T> {
+    // serde's derived structs also accept a positional array: a request body is an object.
+    if bytes.iter().find(|b| !b.is_ascii_whitespace()) != Some(&b'{') {
+        return Err(ServeError::invalid("body", "invalid JSON: expected an object"));
+    }
     let mut de = serde_json::Deserializer::from_slice(bytes);
     serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let path = e.path().to_string();
@@ -77,7 +81,8 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ServeResult<T
             // Unknown fields are already the path's last segment; missing ones are not.
             (p, Some(n)) if p == n || p.ends_with(&format!(".{n}")) => p.to_string(),
             (p, Some(n)) => format!("{p}.{n}"),
-            (".", None) => "body".into(),
+            // A syntax error has no path (`?`): the body itself is at fault.
+            (".", None) | ("?", None) => "body".into(),
             (p, None) => p.to_string(),
         };
         ServeError::invalid(field, format!("invalid JSON: {msg}"))
@@ -115,6 +120,28 @@ struct PredictBody {
     trace: bool,
     seed: Option<u64>,
     center_crop: Option<bool>,
+    /// `[[..noise_dim] x horizon]` or flat, row-major.
+    #[serde(default)]
+    noise: Option<Noise>,
+    steps: Option<u32>,
+    guidance: Option<f32>,
+}
+
+/// Initial noise as nested rows or one flat row-major list.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Noise {
+    Rows(Vec<Vec<f32>>),
+    Flat(Vec<f32>),
+}
+
+impl Noise {
+    fn flatten(self) -> Vec<f32> {
+        match self {
+            Noise::Rows(r) => r.into_iter().flatten().collect(),
+            Noise::Flat(f) => f,
+        }
+    }
 }
 
 pub fn base64_field(s: &str, field: &str) -> ServeResult<Vec<u8>> {
@@ -150,6 +177,9 @@ impl PredictBody {
             trace: self.trace,
             seed: self.seed,
             center_crop: self.center_crop,
+            noise: self.noise.map(Noise::flatten).unwrap_or_default(),
+            steps: self.steps,
+            guidance: self.guidance,
         };
         Ok((self.model, input))
     }

@@ -225,3 +225,24 @@ pub fn repo_root() -> &'static Path {
 pub fn have(cmd: &str, args: &[&str]) -> bool {
     Command::new(cmd).args(args).stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success())
 }
+
+/// Largest absolute difference between two `[[f64]]` JSON matrices, over `b`'s largest
+/// magnitude (the parity tests' relative error).
+pub fn max_rel(a: &Value, b: &Value) -> f64 {
+    let flat = |v: &Value| -> Vec<f64> { v.as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect() };
+    let (a, b) = (flat(a), flat(b));
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f64, |m, v| m.max(v.abs()));
+    a.iter().zip(&b).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+/// A committed reference fixture folder, e.g. `fixture_dir("cogact")`.
+pub fn fixture_dir(family: &str) -> PathBuf {
+    repo_root().join("tests/fixtures").join(family)
+}
+
+/// `tests/fixtures/<family>/expected.json`.
+pub fn fixture_expected(family: &str) -> Value {
+    let path = fixture_dir(family).join("expected.json");
+    serde_json::from_str(&std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}

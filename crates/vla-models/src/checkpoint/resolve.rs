@@ -183,7 +183,8 @@ fn download(hf: &HfSpec, opts: &HubOptions) -> std::result::Result<PathBuf, Stri
     use hf_hub::{Cache, Repo, RepoType};
 
     let mut builder = ApiBuilder::from_cache(Cache::new(opts.cache_dir.clone()))
-        .with_progress(false)
+        // hf-hub's per-file progress bars on a terminal; log lines otherwise.
+        .with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_retries(1);
     if let Some(endpoint) = &opts.endpoint {
         builder = builder.with_endpoint(endpoint.clone());

@@ -19,7 +19,7 @@ use candle_nn::VarBuilder;
 use serde::Deserialize;
 use uaor::{Controller, Params, SampleRequest, Trace};
 
-use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction};
+use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction, SamplingInfo};
 use crate::checkpoint::{
     find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, Weights, INDEX_FILE,
     SINGLE_FILE,
@@ -313,6 +313,12 @@ impl CogAct {
             default_uaor: opts.default_uaor.clone(),
             action_low,
             action_high,
+            sampling: Some(SamplingInfo {
+                noise_shape: [dit.config().horizon(), action_dim],
+                default_steps: opts.sampling.steps,
+                max_steps: dit.config().diffusion_steps,
+                default_guidance: dit.has_uncondition().then_some(opts.sampling.guidance),
+            }),
         })
     }
 

@@ -40,7 +40,7 @@ const STATS_FILE: &str = "statistics.yaml";
 pub struct LlavaOptions {
     pub dtype: DType,
     pub device: Device,
-    /// CALVIN `statistics.yaml` (default: `<checkpoint>/statistics.yaml`).
+    /// CALVIN `statistics.yaml`, or a directory holding one (default: the checkpoint's).
     pub statistics: Option<PathBuf>,
     /// Whether `image_newline` is part of the UaOR memory (spec open question; default yes).
     pub newline_in_memory: bool,
@@ -348,7 +348,12 @@ impl LlavaVla {
         let decoder = Decoder::new(&text, vb.pp("model"), head)?;
         let tokenizer = load_tokenizer(dir)?;
         let bins = BinTokenizer::new(tokenizer.get_vocab_size(false))?;
-        let stats = RobotObsStats::load(&opts.statistics.clone().unwrap_or_else(|| dir.join(STATS_FILE)))?;
+        let stats_path = match &opts.statistics {
+            Some(p) if p.is_dir() => p.join(STATS_FILE),
+            Some(p) => p.clone(),
+            None => dir.join(STATS_FILE),
+        };
+        let stats = RobotObsStats::load(&stats_path)?;
         let info = PolicyInfo {
             family: "llava-vla".into(),
             cameras: CAMERAS.iter().map(|s| s.to_string()).collect(),
@@ -360,6 +365,7 @@ impl LlavaVla {
             default_uaor: opts.default_uaor.clone(),
             action_low: vec![-1.0; ACTION_DIM],
             action_high: vec![1.0; ACTION_DIM],
+            sampling: None,
         };
         Ok(Self { tower, projector, newline, decoder, tokenizer, bins, stats, opts, info })
     }

@@ -30,6 +30,23 @@ pub struct PolicyInfo {
     /// Declared per-dimension action bounds (from the checkpoint's statistics).
     pub action_low: Vec<f64>,
     pub action_high: Vec<f64>,
+    /// What a request may set of a sampling head (diffusion, flow matching); `None` for a
+    /// deterministic head.
+    #[serde(default)]
+    pub sampling: Option<SamplingInfo>,
+}
+
+/// The per-request knobs of a sampling action head, so front ends can check a request
+/// before it joins a batch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SamplingInfo {
+    /// Shape of `PredictOptions::noise`: `[horizon, noise_dim]` (π0 pads to 32 dims).
+    pub noise_shape: [usize; 2],
+    pub default_steps: usize,
+    /// Largest `steps` accepted (DDIM: the training schedule's length).
+    pub max_steps: usize,
+    /// Classifier-free guidance scale; `None` = the head has no guidance.
+    pub default_guidance: Option<f32>,
 }
 
 /// One robot observation, decoded and typed.

@@ -205,6 +205,7 @@ impl OpenVlaOft {
             default_uaor: opts.default_uaor.clone(),
             action_low,
             action_high,
+            sampling: None,
         })
     }
 
