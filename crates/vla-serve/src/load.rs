@@ -7,6 +7,7 @@ use candle_core::DType;
 use vla_models::policies::cogact::{CogAct, CogactOptions};
 use vla_models::policies::llava_vla::{LlavaOptions, LlavaVla};
 use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
+use vla_models::policies::pi0::{Pi0, Pi0Options};
 use vla_models::policies::Policy;
 
 /// Serving choices that apply to every family.
@@ -26,8 +27,9 @@ pub struct LoadChoices {
     pub device: candle_core::Device,
 }
 
-/// The family key of a checkpoint: its `model_type`, or `cogact` for CogACT's config
-/// (which has none but names an `action_model_type`).
+/// The family key of a checkpoint: its `model_type`, `cogact` for CogACT's config (which has
+/// none but names an `action_model_type`), `pi0` for openpi's converter config (none either,
+/// but `paligemma_variant`) or LeRobot's (`"type": "pi0"`).
 fn model_type(dir: &Path) -> anyhow::Result<String> {
     let path = dir.join("config.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -35,7 +37,14 @@ fn model_type(dir: &Path) -> anyhow::Result<String> {
     if let Some(m) = v.get("model_type").and_then(|m| m.as_str()) {
         return Ok(m.to_string());
     }
-    Ok(if v.get("action_model_type").is_some() { "cogact" } else { "" }.to_string())
+    let family = if v.get("action_model_type").is_some() {
+        "cogact"
+    } else if v.get("paligemma_variant").is_some() || v.get("type").and_then(|t| t.as_str()) == Some("pi0") {
+        "pi0"
+    } else {
+        ""
+    };
+    Ok(family.to_string())
 }
 
 pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn Policy>> {
@@ -75,6 +84,16 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
                 ..CogactOptions::default()
             };
             Ok(Box::new(CogAct::load(&dir, opts).with_context(|| format!("loading CogACT from {}", dir.display()))?))
+        }
+        "pi0" => {
+            let opts = Pi0Options {
+                dtype: choices.dtype,
+                device: choices.device.clone(),
+                asset_id: choices.unnorm_key.clone(),
+                tokenizer: choices.tokenizer.clone(),
+                default_uaor: choices.default_uaor.clone(),
+            };
+            Ok(Box::new(Pi0::load(&dir, opts).with_context(|| format!("loading π0 from {}", dir.display()))?))
         }
         other => anyhow::bail!("{}: model_type `{other}` is not a supported policy family", dir.display()),
     }

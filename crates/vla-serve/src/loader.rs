@@ -35,6 +35,10 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
     let policy = load_policy(spec, &choices)?;
     let info = policy.info();
+    // A config that names a family must get that family (catches a checkpoint path mix-up).
+    if let Some(f) = cfg.family {
+        anyhow::ensure!(f.as_str() == info.family, "model `{name}`: the config names family `{}`, the checkpoint holds `{}`", f.as_str(), info.family);
+    }
     tracing::info!(model = name, family = %info.family, layers = info.num_layers, horizon = info.horizon, action_dim = info.action_dim, dtype = ?choices.dtype, secs = format_args!("{:.2}", t.elapsed().as_secs_f64()), "model ready");
     Ok(policy)
 }

@@ -15,6 +15,8 @@ pub enum Family {
     Cogact,
     #[value(name = "llava-vla")]
     LlavaVla,
+    #[value(name = "pi0")]
+    Pi0,
     /// A plain HF Llama causal LM (the decoder benchmark's model).
     Llama,
 }
@@ -39,6 +41,7 @@ pub fn run(a: SynthArgs) -> anyhow::Result<()> {
         Family::OpenvlaOft => synth::openvla_oft::synth(&a.out, size, a.seed, a.dtype.dtype())?,
         Family::Cogact => synth::cogact::synth(&a.out, size, a.seed, a.dtype.dtype())?,
         Family::LlavaVla => synth::llava_vla::synth(&a.out, size, a.seed, a.dtype.dtype())?,
+        Family::Pi0 => synth::pi0::synth(&a.out, size, a.seed, a.dtype.dtype())?,
         Family::Llama => synth::llama::synth(&a.out, size, a.seed, a.dtype.dtype())?,
     }
     tracing::info!(out = %a.out.display(), "synthesized checkpoint (random weights: its actions are meaningless)");

@@ -4,6 +4,7 @@
 pub mod cogact;
 pub mod llava_vla;
 pub mod openvla_oft;
+pub mod pi0;
 
 use serde::{Deserialize, Serialize};
 use uaor::{Params, Trace};

@@ -6,6 +6,7 @@ pub mod cogact;
 pub mod llama;
 pub mod llava_vla;
 pub mod openvla_oft;
+pub mod pi0;
 
 use std::collections::HashMap;
 use std::path::Path;
