@@ -97,6 +97,23 @@ pub fn act_input(obs: &Map<String, Value>) -> ServeResult<RequestInput> {
     Ok(RequestInput { instruction, images, proprio, ..Default::default() })
 }
 
+/// An error from the shared decoder, its field named as the `/act` payload names it
+/// (`images[1].height` → `wrist_image.height`, `proprio[2]` → `state[2]`).
+fn act_error(mut e: ServeError, obs: &Map<String, Value>) -> ServeError {
+    let keys: Vec<&str> = std::iter::once("full_image").chain(obs.keys().map(String::as_str).filter(|k| k.contains("wrist"))).collect();
+    let renamed = e.field.as_deref().and_then(|f| {
+        if let Some(rest) = f.strip_prefix("proprio") {
+            return Some(format!("state{rest}"));
+        }
+        let (i, rest) = f.strip_prefix("images[")?.split_once(']')?;
+        Some(format!("{}{rest}", keys.get(i.parse::<usize>().ok()?)?))
+    });
+    if renamed.is_some() {
+        e.field = renamed;
+    }
+    e
+}
+
 /// Unwraps `{"encoded": "<json>"}`; returns the observation and whether it was wrapped.
 fn observation(payload: Value) -> ServeResult<(Map<String, Value>, bool)> {
     let Value::Object(map) = payload else { return Err(ServeError::invalid("body", "expected a JSON object")) };
@@ -122,7 +139,7 @@ pub async fn act(State(app): State<Arc<App>>, Query(q): Query<HashMap<String, St
     let payload: Value = serde_json::from_slice(&bytes).map_err(|e| ServeError::invalid("body", format!("invalid JSON: {e}")))?;
     let (obs, wrapped) = observation(payload)?;
     let input = act_input(&obs)?;
-    let answer = app.predict(q.get("model").map(String::as_str), input, client_deadline(&headers)?, "act").await?;
+    let answer = app.predict(q.get("model").map(String::as_str), input, client_deadline(&headers)?, "act").await.map_err(|e| act_error(e, &obs))?;
     let chunk = Value::Array(answer.prediction.actions.iter().map(|r| numpy_f8(r)).collect());
     Ok(Json(if wrapped { Value::String(chunk.to_string()) } else { chunk }))
 }

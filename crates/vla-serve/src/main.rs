@@ -13,6 +13,7 @@ mod error;
 #[cfg(feature = "fault-injection")]
 mod fault;
 mod grpc;
+mod limits;
 mod load;
 mod loader;
 mod metrics;

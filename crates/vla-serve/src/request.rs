@@ -13,6 +13,8 @@ use crate::overrides::UaorOverrides;
 pub const MAX_INSTRUCTION_BYTES: usize = 4096;
 /// Largest image side accepted; bounds the decode allocation whatever the header claims.
 pub const MAX_IMAGE_SIDE: u32 = 4096;
+/// Most bytes one image's decoder may allocate (an 8-bit RGBA frame of the largest side).
+pub const MAX_DECODE_BYTES: u64 = MAX_IMAGE_SIDE as u64 * MAX_IMAGE_SIDE as u64 * 4;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ImageFormat {
@@ -122,13 +124,25 @@ fn decode_encoded(data: &[u8], format: Option<ImageFormat>, field: &str) -> Serv
         Some(ImageFormat::Jpeg) => reader.set_format(image::ImageFormat::Jpeg),
         None => reader = reader.with_guessed_format().map_err(|e| ServeError::invalid(field, format!("cannot read image: {e}")))?,
     }
+    if reader.format() == Some(image::ImageFormat::Jpeg) && !ends_with_jpeg_eoi(data) {
+        // The JPEG decoder fills a truncated scan with grey instead of failing.
+        return Err(ServeError::invalid(field, "cannot decode image: truncated JPEG (no end-of-image marker)"));
+    }
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_BYTES);
     reader.limits(limits);
     let rgb = reader.decode().map_err(bad)?.to_rgb8();
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
     RgbImage::new(w, h, rgb.into_raw()).map_err(|e| ServeError::invalid(field, e.to_string()))
+}
+
+/// A complete JPEG ends with the EOI marker `FF D9`, possibly followed by a little padding.
+/// Entropy-coded data stuffs every `FF` byte, so the marker cannot occur inside a scan.
+fn ends_with_jpeg_eoi(data: &[u8]) -> bool {
+    let tail = &data[data.len().saturating_sub(64)..];
+    tail.windows(2).any(|w| w == [0xFF, 0xD9])
 }
 
 fn decode_raw(data: &[u8], height: usize, width: usize, channels: usize, field: &str) -> ServeResult<RgbImage> {

@@ -162,6 +162,7 @@ async fn serve_grpc(listener: TcpListener, app: Arc<App>, stop: watch::Receiver<
         auth_app.authorize(header).map(|()| req).map_err(tonic::Status::from)
     });
     tonic::transport::Server::builder()
+        .layer(tower::util::MapResponseLayer::new(crate::limits::oversized_is_resource_exhausted))
         .add_service(health_svc)
         .add_service(reflection)
         .add_service(reflection_alpha)
