@@ -22,6 +22,8 @@ pub enum Target {
     Decoder,
     /// The full OpenVLA-OFT policy forward.
     Oft,
+    /// π0: prefix pass, per-step expert cost and total.
+    Pi0,
 }
 
 #[derive(Args)]
@@ -134,6 +136,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     match a.target {
         Target::Decoder => bench_decoder(a),
         Target::Oft => crate::bench_oft::run(&a),
+        Target::Pi0 => crate::bench_pi0::run(&a),
     }
 }
 

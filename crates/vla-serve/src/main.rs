@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_oft;
+mod bench_pi0;
 mod cli;
 mod client;
 mod compat;
