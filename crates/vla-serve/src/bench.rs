@@ -22,6 +22,10 @@ pub enum Target {
     Decoder,
     /// The full OpenVLA-OFT policy forward.
     Oft,
+    /// CogACT: VLM pass and DiT sampling.
+    Cogact,
+    /// LLaVA-VLA: prefill and per-token decode.
+    LlavaVla,
     /// π0: prefix pass, per-step expert cost and total.
     Pi0,
 }
@@ -137,6 +141,8 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         Target::Decoder => bench_decoder(a),
         Target::Oft => crate::bench_oft::run(&a),
         Target::Pi0 => crate::bench_pi0::run(&a),
+        Target::Cogact => crate::bench_cogact::run(&a),
+        Target::LlavaVla => crate::bench_llava::run(&a),
     }
 }
 

@@ -1,6 +1,8 @@
 //! `vla-serve`: serve, query and benchmark VLA policies with UaOR.
 
 mod bench;
+mod bench_cogact;
+mod bench_llava;
 mod bench_oft;
 mod bench_pi0;
 mod cli;

@@ -487,19 +487,25 @@ impl LlavaVla {
 
     /// Greedy decoding of the 35 action tokens for one observation.
     pub fn generate(&self, obs: &Observation, opts: &PredictOptions) -> Result<Generation> {
+        self.generate_tokens(obs, opts, NUM_ACTION_TOKENS)
+    }
+
+    /// Greedy decoding of the first `n` action tokens (`n = 1` is the prefill alone, which
+    /// the benchmark separates from per-token decoding).
+    pub fn generate_tokens(&self, obs: &Observation, opts: &PredictOptions, n: usize) -> Result<Generation> {
         self.validate(obs)?;
         let p = self.prepare(obs, opts)?;
         let mut cache = KvCache::new(self.decoder.num_layers());
-        let (mut tokens, mut steps) = (Vec::with_capacity(NUM_ACTION_TOKENS), Vec::new());
+        let (mut tokens, mut steps) = (Vec::with_capacity(n), Vec::new());
         let mut x = p.embeds;
-        while tokens.len() < NUM_ACTION_TOKENS {
+        while tokens.len() < n {
             let (tok, trace) = self.step(&x, &mut cache, &p.memory, opts)?;
             tokens.push(tok);
             steps.extend(trace);
             x = self.decoder.embed(&Tensor::new(&[tok], &self.opts.device)?)?.unsqueeze(0)?;
         }
         let traced = opts.trace || opts.uaor.is_some();
-        Ok(Generation { tokens, steps: (traced && steps.len() == NUM_ACTION_TOKENS).then_some(steps) })
+        Ok(Generation { tokens, steps: (traced && steps.len() == n).then_some(steps) })
     }
 
     /// 35 ids → 5 × 7 actions (bin centres, step-major), gripper to ±1.
