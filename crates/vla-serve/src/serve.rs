@@ -13,7 +13,7 @@ use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
 
 use crate::config::Config;
-use crate::engine::Engine;
+use crate::engine::{Engine, ModelState};
 use crate::grpc::pb::policy_service_server::PolicyServiceServer;
 use crate::grpc::{pb, GrpcService};
 use crate::metrics::Metrics;
@@ -78,10 +78,33 @@ async fn serve(cfg: Config) -> anyhow::Result<()> {
     tokio::spawn(wait_for_signal(stop_tx));
     let rest_task = tokio::spawn(serve_rest(rest, app.clone(), stop_rx.clone()));
     let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), stop_rx.clone()));
-    drain(rest_task, grpc_task, stop_rx).await?;
+    tokio::select! {
+        r = drain(rest_task, grpc_task, stop_rx) => r?,
+        // Nothing can ever be served: fail start-up (exit 1) with each model's reason.
+        reasons = every_model_failed(engine.clone()) => anyhow::bail!("no model could be loaded: {reasons}"),
+    }
     tokio::task::spawn_blocking(move || engine.shutdown(Duration::from_secs(5))).await?;
     tracing::info!("drained; exiting");
     Ok(())
+}
+
+/// Resolves, with the reasons, once every model has failed to load; never while one loads or
+/// serves. One failed model among others only shows in `/readyz` and the logs.
+async fn every_model_failed(engine: Arc<Engine>) -> String {
+    loop {
+        let states: Vec<ModelState> = engine.models().iter().map(|m| m.state()).collect();
+        if states.iter().any(|s| matches!(s, ModelState::Ready(_))) {
+            return std::future::pending().await;
+        }
+        let reasons: Vec<String> = states.iter().zip(engine.models()).filter_map(|(s, m)| match s {
+            ModelState::Failed(msg) => Some(format!("model `{}`: {msg}", m.name)),
+            _ => None,
+        }).collect();
+        if reasons.len() == states.len() {
+            return reasons.join("; ");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 }
 
 /// Waits for both servers; once stopping, gives them `DRAIN_TIMEOUT`.
