@@ -230,6 +230,7 @@ fn ready_info(name: &str, info: &PolicyInfo) -> pb::ModelInfo {
         state_message: String::new(),
         family: info.family.clone(),
         cameras: info.cameras.clone(),
+        min_images: info.min_images.unwrap_or(info.cameras.len()) as u32,
         image_size: info.image_size as u32,
         proprio_dim: info.proprio_dim.map(|d| d as u32),
         action_dim: info.action_dim as u32,

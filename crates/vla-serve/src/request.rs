@@ -102,8 +102,10 @@ fn check_instruction(s: &str) -> ServeResult<()> {
 
 fn decode_images(images: &[ImageInput], info: &PolicyInfo) -> ServeResult<Vec<RgbImage>> {
     let want = info.cameras.len();
-    if images.len() != want {
-        let msg = format!("expected {want} images ({}), got {}", info.cameras.join(", "), images.len());
+    let min = info.min_images.unwrap_or(want).min(want);
+    if images.len() < min || images.len() > want {
+        let count = if min == want { want.to_string() } else { format!("{min} to {want}") };
+        let msg = format!("expected {count} images ({}), got {}", info.cameras.join(", "), images.len());
         return Err(ServeError::invalid("images", msg));
     }
     images.iter().enumerate().map(|(i, im)| decode_image(im, &format!("images[{i}]"))).collect()
@@ -182,6 +184,7 @@ mod tests {
         PolicyInfo {
             family: "openvla-oft".into(),
             cameras: vec!["primary".into(), "wrist".into()],
+            min_images: None,
             image_size: 224,
             proprio_dim: Some(8),
             action_dim: 7,

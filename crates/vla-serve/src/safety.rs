@@ -75,6 +75,7 @@ mod tests {
         PolicyInfo {
             family: "openvla-oft".into(),
             cameras: vec!["primary".into()],
+            min_images: None,
             image_size: 224,
             proprio_dim: None,
             action_dim: 2,

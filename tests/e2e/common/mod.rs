@@ -27,6 +27,8 @@ pub struct Server {
     child: Child,
     pub rest: String,
     pub grpc: String,
+    /// The openpi websocket endpoint (`http://` form), when the server runs one.
+    pub openpi: Option<String>,
     pub log: Arc<Mutex<String>>,
     /// XDG_CACHE_HOME of this server (holds the synthesized demo checkpoint).
     pub cache: tempfile::TempDir,
@@ -67,14 +69,19 @@ impl Server {
 
     /// A server from TOML text; addresses are overridden to free loopback ports.
     pub fn with_config(toml: &str) -> Self {
-        let mut f = tempfile::Builder::new().suffix(".toml").tempfile().unwrap();
-        std::io::Write::write_all(&mut f, toml.as_bytes()).unwrap();
-        Self::spawn(Some(f), &[])
+        Self::with_config_args(toml, &[])
     }
 
     /// The demo model with the given `[limits]` / `[server]` extras.
     pub fn demo_with(extra: &str) -> Self {
         Self::with_config(&format!("{extra}\n{DEMO_MODEL}"))
+    }
+
+    /// A server from TOML text with extra `serve` flags.
+    pub fn with_config_args(toml: &str, args: &[&str]) -> Self {
+        let mut f = tempfile::Builder::new().suffix(".toml").tempfile().unwrap();
+        std::io::Write::write_all(&mut f, toml.as_bytes()).unwrap();
+        Self::spawn(Some(f), args)
     }
 
     fn spawn(config: Option<tempfile::NamedTempFile>, extra: &[&str]) -> Self {
@@ -98,7 +105,8 @@ impl Server {
                 panic!("server printed no `listening` line; log:\n{}", log.lock().unwrap());
             }
         };
-        Server { rest: addr(&line, "rest"), grpc: addr(&line, "grpc"), child, log, cache, _config: config }
+        let openpi = line.contains(" openpi=").then(|| addr(&line, "openpi"));
+        Server { rest: addr(&line, "rest"), grpc: addr(&line, "grpc"), openpi, child, log, cache, _config: config }
     }
 
     pub fn demo_checkpoint(&self) -> PathBuf {

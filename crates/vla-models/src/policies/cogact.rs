@@ -305,6 +305,7 @@ impl CogAct {
         Ok(PolicyInfo {
             family: "cogact".into(),
             cameras: CAMERAS.iter().map(|s| s.to_string()).collect(),
+            min_images: None,
             image_size: vision.image_size(),
             proprio_dim: None,
             action_dim,

@@ -357,6 +357,7 @@ impl LlavaVla {
         let info = PolicyInfo {
             family: "llava-vla".into(),
             cameras: CAMERAS.iter().map(|s| s.to_string()).collect(),
+            min_images: None,
             image_size: tower.config().image_size,
             proprio_dim: Some(PROPRIO_DIM),
             action_dim: ACTION_DIM,

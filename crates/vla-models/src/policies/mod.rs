@@ -18,6 +18,10 @@ pub struct PolicyInfo {
     pub family: String,
     /// Camera images per observation, in order (e.g. primary, wrist).
     pub cameras: Vec<String>,
+    /// Fewest images a request may send (the first ones in `cameras` order; the rest are
+    /// masked); `None` = every camera is required.
+    #[serde(default)]
+    pub min_images: Option<usize>,
     /// Square side images are resized to.
     pub image_size: usize,
     /// Proprio width, `None` when the model takes none.

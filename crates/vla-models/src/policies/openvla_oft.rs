@@ -197,6 +197,7 @@ impl OpenVlaOft {
         Ok(PolicyInfo {
             family: "openvla-oft".into(),
             cameras: CAMERA_NAMES[..opts.num_images].iter().map(|s| s.to_string()).collect(),
+            min_images: None,
             image_size: vision.image_size(),
             proprio_dim,
             action_dim,

@@ -353,6 +353,8 @@ impl Pi0 {
         Ok(PolicyInfo {
             family: "pi0".into(),
             cameras: CAMERAS.iter().map(|s| s.to_string()).collect(),
+            // openpi masks missing cameras (LIBERO sends base + left wrist).
+            min_images: Some(1),
             image_size: vcfg.image_size,
             proprio_dim: Some(state.dim()),
             action_dim: out,

@@ -1,0 +1,141 @@
+//! The openpi-compatible websocket endpoint, driven the way `openpi_client` drives openpi's
+//! server: metadata frame first, msgpack-numpy observations (LIBERO keys, uint8 HWC images),
+//! answers with `actions` / `policy_timing` / `server_timing`; `/healthz` on the same port;
+//! bad input answered as a text frame while the connection keeps serving.
+
+mod common;
+
+use common::*;
+use futures_util::{SinkExt, StreamExt};
+use rmpv::Value;
+use serde_json::Value as Json;
+use tokio_tungstenite::tungstenite::Message;
+
+type Socket = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// `np.ndarray` as openpi's msgpack_numpy packs it.
+fn ndarray(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
+    Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+        (Value::Binary(b"dtype".to_vec()), Value::from(dtype)),
+        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&n| Value::from(n as u64)).collect())),
+    ])
+}
+
+fn f32_array(v: &[f32], shape: &[usize]) -> Value {
+    ndarray("<f4", shape, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+}
+
+fn image(file: &str) -> Value {
+    let img = image::open(fixture_dir("pi0").join(file)).unwrap().to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    ndarray("|u1", &[h, w, 3], img.into_raw())
+}
+
+fn libero_obs(obs: &Json, extra: Vec<(&str, Value)>) -> Value {
+    let state: Vec<f32> = obs["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+    let mut m = vec![
+        (Value::from("observation/image"), image(obs["images"][0].as_str().unwrap())),
+        (Value::from("observation/wrist_image"), image(obs["images"][1].as_str().unwrap())),
+        (Value::from("observation/state"), f32_array(&state, &[state.len()])),
+        (Value::from("prompt"), Value::from(obs["instruction"].as_str().unwrap())),
+    ];
+    for (k, v) in extra {
+        m.retain(|(key, _)| key.as_str() != Some(k));
+        m.push((Value::from(k), v));
+    }
+    Value::Map(m)
+}
+
+fn pack(v: &Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, v).unwrap();
+    out
+}
+
+fn get<'a>(v: &'a Value, k: &str) -> &'a Value {
+    let key_is = |key: &Value| key.as_str() == Some(k) || matches!(key, Value::Binary(b) if b == k.as_bytes());
+    v.as_map().unwrap().iter().find(|(key, _)| key_is(key)).map(|(_, v)| v).unwrap_or_else(|| panic!("no key {k} in {v}"))
+}
+
+/// The `actions` array of an answer as `[[f64]]` JSON.
+fn actions(answer: &Value) -> Json {
+    let a = get(answer, "actions");
+    assert_eq!(get(a, "dtype").as_str(), Some("<f8"));
+    let shape: Vec<usize> = get(a, "shape").as_array().unwrap().iter().map(|n| n.as_u64().unwrap() as usize).collect();
+    let Value::Binary(data) = get(a, "data") else { panic!("data is not bytes") };
+    let flat: Vec<f64> = data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+    assert_eq!(flat.len(), shape[0] * shape[1]);
+    serde_json::json!(flat.chunks(shape[1]).collect::<Vec<_>>())
+}
+
+async fn binary(ws: &mut Socket) -> Value {
+    match ws.next().await.unwrap().unwrap() {
+        Message::Binary(b) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
+        other => panic!("expected a binary frame, got {other:?}"),
+    }
+}
+
+fn server() -> Server {
+    let tiny = fixture_dir("pi0").join("tiny");
+    Server::with_config_args(
+        &format!("[[models]]\nname = \"pi0\"\nfamily = \"pi0\"\ncheckpoint = \"{}\"\n[models.uaor]\nenabled = false\n", tiny.display()),
+        &["--openpi-addr", "127.0.0.1:0"],
+    )
+}
+
+#[tokio::test]
+async fn an_openpi_client_gets_the_reference_chunk() {
+    bounded(async {
+        let s = server().ready().await;
+        let openpi = s.openpi.clone().expect("openpi= in the listening line");
+        let health = reqwest::get(format!("{openpi}/healthz")).await.unwrap();
+        assert_eq!((health.status().as_u16(), health.text().await.unwrap()), (200, "OK\n".to_string()));
+
+        let (mut ws, _) = tokio_tungstenite::connect_async(openpi.replace("http://", "ws://")).await.unwrap();
+        let meta = binary(&mut ws).await;
+        assert_eq!(get(&meta, "model").as_str(), Some("pi0"));
+        assert_eq!(get(&meta, "action_horizon").as_u64(), Some(50));
+
+        let exp = fixture_expected("pi0");
+        let obs = &exp["observations"][0];
+        let case = |n: &str| obs["cases"].as_array().unwrap().iter().find(|c| c["name"] == n).unwrap().clone();
+        let noise = candle_core::Tensor::read_npy(fixture_dir("pi0").join("obs0_noise.npy")).unwrap();
+        let noise = noise.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        ws.send(Message::Binary(pack(&libero_obs(obs, vec![("noise", f32_array(&noise, &[50, 32]))])).into())).await.unwrap();
+        let first = binary(&mut ws).await;
+        assert!(max_rel(&actions(&first), &case("off")["actions"]) < 1e-4);
+        assert!(get(get(&first, "policy_timing"), "infer_ms").as_f64().unwrap() > 0.0);
+
+        // Strict request/response on one socket; the second answer reports the first's total.
+        ws.send(Message::Binary(pack(&libero_obs(obs, vec![("seed", Value::from(7u64))])).into())).await.unwrap();
+        let second = binary(&mut ws).await;
+        assert!(max_rel(&actions(&second), &case("seed7")["actions"]) < 1e-4);
+        assert!(get(get(&second, "server_timing"), "prev_total_ms").as_f64().unwrap() > 0.0);
+
+        // Bad input: a text frame naming the field (the openpi client raises it), and the
+        // connection keeps serving.
+        let bad = [
+            libero_obs(obs, vec![("observation/image", ndarray("|O", &[1], vec![0]))]),
+            libero_obs(obs, vec![("observation/state", f32_array(&[0.0; 3], &[3]))]),
+            libero_obs(obs, vec![("observation/wrist_image", ndarray("|u1", &[4, 4, 3], vec![0; 7]))]),
+            Value::Array(vec![]),
+        ];
+        for (i, b) in bad.iter().enumerate() {
+            ws.send(Message::Binary(pack(b).into())).await.unwrap();
+            match ws.next().await.unwrap().unwrap() {
+                Message::Text(t) => {
+                    let e: Json = serde_json::from_str(&t).unwrap();
+                    assert_eq!(e["error"]["code"], "invalid_argument", "case {i}: {e}");
+                    assert!(e["error"]["field"].is_string(), "case {i}: {e}");
+                }
+                other => panic!("case {i}: expected a text error frame, got {other:?}"),
+            }
+        }
+        ws.send(Message::Binary(pack(&libero_obs(obs, vec![("seed", Value::from(7u64))])).into())).await.unwrap();
+        assert_eq!(actions(&binary(&mut ws).await), actions(&second), "same answer after the errors");
+        ws.close(None).await.unwrap();
+    })
+    .await
+}
