@@ -139,3 +139,43 @@ async fn an_openpi_client_gets_the_reference_chunk() {
     })
     .await
 }
+
+#[tokio::test]
+async fn pi0_serves_over_rest_and_grpc_with_a_masked_camera() {
+    bounded(async {
+        let s = server().ready().await;
+        let exp = fixture_expected("pi0");
+        let obs = &exp["observations"][0];
+        let case = |n: &str| obs["cases"].as_array().unwrap().iter().find(|c| c["name"] == n).unwrap().clone();
+        let noise = candle_core::Tensor::read_npy(fixture_dir("pi0").join("obs0_noise.npy")).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let pngs: Vec<Vec<u8>> = obs["images"].as_array().unwrap().iter().map(|f| std::fs::read(fixture_dir("pi0").join(f.as_str().unwrap())).unwrap()).collect();
+        // Two of three cameras (LIBERO): the right wrist is masked.
+        let body = serde_json::json!({
+            "instruction": obs["instruction"],
+            "images": pngs.iter().map(|p| serde_json::json!({"png": b64(p)})).collect::<Vec<_>>(),
+            "proprio": obs["state"], "noise": noise, "uaor": {"enabled": false},
+        });
+        let (st, r) = post(&reqwest::Client::new(), &format!("{}/v1/predict", s.rest), &body).await;
+        assert_eq!(st, 200, "{r}");
+        assert_eq!(r["shape"], serde_json::json!([50, 7]));
+        assert!(max_rel(&r["actions"], &case("off")["actions"]) < 1e-4);
+
+        let mut g = grpc_client(&s).await;
+        let img = |b: &Vec<u8>| pb::Image { data: Some(pb::image::Data::Encoded(pb::EncodedImage { format: pb::ImageFormat::Png as i32, data: b.clone() })) };
+        let o = pb::Observation {
+            instruction: obs["instruction"].as_str().unwrap().into(),
+            images: pngs.iter().map(img).collect(),
+            proprio: obs["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect(),
+            noise,
+            steps: Some(5),
+            ..Default::default()
+        };
+        let c = g.predict(pb::PredictRequest { observation: Some(o) }).await.unwrap().into_inner().chunk.unwrap();
+        let rows = serde_json::json!(c.actions.chunks(7).collect::<Vec<_>>());
+        assert!(max_rel(&rows, &case("steps5")["actions"]) < 1e-4);
+        let info = g.get_model_info(pb::GetModelInfoRequest { name: "pi0".into() }).await.unwrap().into_inner();
+        assert_eq!((info.cameras.len(), info.min_images, info.horizon, info.action_dim), (3, 1, 50, 7));
+        assert_eq!(info.sampling.unwrap().noise_shape, vec![50, 32]);
+    })
+    .await
+}
