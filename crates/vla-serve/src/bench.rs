@@ -28,6 +28,8 @@ pub enum Target {
     LlavaVla,
     /// π0: prefix pass, per-step expert cost and total.
     Pi0,
+    /// The served demo under concurrent gRPC load (`--clients`, `--requests`).
+    Load,
 }
 
 #[derive(Args)]
@@ -55,6 +57,8 @@ pub struct BenchArgs {
     pub(crate) torch: bool,
     #[arg(long, default_value_t = 2)]
     pub(crate) threads: usize,
+    #[command(flatten)]
+    pub(crate) load: crate::bench_load::LoadArgs,
 }
 
 pub(crate) fn default_checkpoint(name: &str) -> PathBuf {
@@ -143,6 +147,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         Target::Pi0 => crate::bench_pi0::run(&a),
         Target::Cogact => crate::bench_cogact::run(&a),
         Target::LlavaVla => crate::bench_llava::run(&a),
+        Target::Load => crate::bench_load::run(&a.load),
     }
 }
 

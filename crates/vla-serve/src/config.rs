@@ -32,6 +32,9 @@ pub struct ServerConfig {
     pub auth_token: Option<String>,
     /// Name of an environment variable holding the token (keeps it out of the file).
     pub auth_token_env: Option<String>,
+    /// PEM certificate chain and private key: both set = REST and gRPC speak TLS only.
+    pub tls_cert: Option<std::path::PathBuf>,
+    pub tls_key: Option<std::path::PathBuf>,
 }
 
 impl Default for ServerConfig {
@@ -41,6 +44,8 @@ impl Default for ServerConfig {
             grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
             auth_token: None,
             auth_token_env: None,
+            tls_cert: None,
+            tls_key: None,
         }
     }
 }
@@ -236,6 +241,9 @@ impl Config {
                 return Err(format!("key `{key}`: must be at least 1"));
             }
         }
+        if self.server.tls_cert.is_some() != self.server.tls_key.is_some() {
+            return Err("key `server.tls_cert` / `server.tls_key`: give both or neither".into());
+        }
         if self.models.is_empty() {
             return Err("key `models`: at least one model is required".into());
         }
@@ -289,6 +297,20 @@ mod tests {
             count += 1;
         }
         assert!(count >= 9, "expected the demo and the paper configs, found {count}");
+        Ok(())
+    }
+
+    #[test]
+    fn binds_loopback_unless_configured() -> Result<(), String> {
+        let minimal = Config::parse("[[models]]\nname = 'a'\ncheckpoint = 'x'\n")?;
+        for cfg in [Config::demo(), minimal] {
+            assert!(cfg.server.rest_addr.ip().is_loopback() && cfg.server.grpc_addr.ip().is_loopback(), "{:?}", cfg.server);
+            assert!(cfg.server.tls_cert.is_none() && cfg.server.auth_token.is_none());
+        }
+        let open = Config::parse("[server]\nrest_addr = '0.0.0.0:8000'\n[[models]]\nname = 'a'\ncheckpoint = 'x'\n")?;
+        assert!(!open.server.rest_addr.ip().is_loopback());
+        let e = Config::parse("[server]\ntls_cert = 'c.pem'\n[[models]]\nname = 'a'\ncheckpoint = 'x'\n").err().unwrap_or_default();
+        assert!(e.contains("server.tls_key"), "{e}");
         Ok(())
     }
 

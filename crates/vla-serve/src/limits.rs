@@ -19,6 +19,23 @@ pub fn oversized_is_resource_exhausted<B>(mut resp: http::Response<B>) -> http::
     resp
 }
 
+/// Reads and drops a refused request's body: at most `limit` bytes, for at most 5 s, never
+/// holding more than one frame.
+pub async fn discard_body(body: axum::body::Body, limit: usize) {
+    use tokio_stream::StreamExt;
+    let mut frames = body.into_data_stream();
+    let mut seen = 0usize;
+    let drain = async {
+        while let Some(Ok(frame)) = frames.next().await {
+            seen += frame.len();
+            if seen > limit {
+                break;
+            }
+        }
+    };
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(5), drain).await;
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,6 +1,7 @@
 //! `vla-serve`: serve, query and benchmark VLA policies with UaOR.
 
 mod bench;
+mod bench_load;
 mod bench_cogact;
 mod bench_llava;
 mod bench_oft;
@@ -28,6 +29,7 @@ mod safety;
 mod serve;
 mod service;
 mod synth;
+mod tls;
 
 use clap::Parser;
 

@@ -44,8 +44,9 @@ async fn auth(State(app): State<Arc<App>>, req: Request, next: Next) -> Response
     match app.authorize(header) {
         Ok(()) => next.run(req).await,
         Err(e) => {
-            // The body stays unread: close the connection so the client does not reuse it
-            // (a reused half-read connection surfaces as a broken pipe on the next request).
+            // Read and discard the body (bounded) so a client still writing it reads the 401
+            // instead of a broken pipe (always so over TLS); then close the connection anyway.
+            crate::limits::discard_body(req.into_body(), app.limits.max_request_bytes).await;
             let mut r = e.into_response();
             r.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
             r

@@ -66,18 +66,22 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
 async fn serve(cfg: Config) -> anyhow::Result<()> {
     let rest = TcpListener::bind(cfg.server.rest_addr).await.with_context(|| format!("binding REST on {}", cfg.server.rest_addr))?;
     let grpc = TcpListener::bind(cfg.server.grpc_addr).await.with_context(|| format!("binding gRPC on {}", cfg.server.grpc_addr))?;
+    let tls = match (&cfg.server.tls_cert, &cfg.server.tls_key) {
+        (Some(cert), Some(key)) => Some(crate::tls::Tls::load(cert, key)?),
+        _ => None,
+    };
     let metrics = Arc::new(Metrics::default());
     let engine = Engine::start(&cfg, metrics.clone())?;
     let app = Arc::new(App { engine: engine.clone(), metrics, limits: cfg.limits.clone(), auth_token: cfg.auth_token()? });
     let (rest_addr, grpc_addr) = (rest.local_addr()?, grpc.local_addr()?);
     // One parseable line on stdout: scripts and tests read the bound ports from it.
-    println!("listening rest={rest_addr} grpc={grpc_addr}");
+    println!("listening rest={rest_addr} grpc={grpc_addr}{}", if tls.is_some() { " tls=on" } else { "" });
     tracing::info!(%rest_addr, %grpc_addr, models = cfg.models.len(), "serving; models load in the background");
 
     let (stop_tx, stop_rx) = watch::channel(false);
     tokio::spawn(wait_for_signal(stop_tx));
-    let rest_task = tokio::spawn(serve_rest(rest, app.clone(), stop_rx.clone()));
-    let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), stop_rx.clone()));
+    let rest_task = tokio::spawn(serve_rest(rest, app.clone(), tls.clone(), stop_rx.clone()));
+    let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), tls, stop_rx.clone()));
     tokio::select! {
         r = drain(rest_task, grpc_task, stop_rx) => r?,
         // Nothing can ever be served: fail start-up (exit 1) with each model's reason.
@@ -159,12 +163,16 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
-async fn serve_rest(listener: TcpListener, app: Arc<App>, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
-    axum::serve(listener, crate::rest::router(app)).with_graceful_shutdown(stopped(stop)).await?;
+async fn serve_rest(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls::Tls>, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
+    let router = crate::rest::router(app);
+    match tls {
+        Some(tls) => axum::serve(tls.rest_listener(listener)?, router).with_graceful_shutdown(stopped(stop)).await?,
+        None => axum::serve(listener, router).with_graceful_shutdown(stopped(stop)).await?,
+    }
     Ok(())
 }
 
-async fn serve_grpc(listener: TcpListener, app: Arc<App>, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
+async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls::Tls>, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
     let limit = app.limits.max_request_bytes;
     let (health, health_svc) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
@@ -184,7 +192,11 @@ async fn serve_grpc(listener: TcpListener, app: Arc<App>, stop: watch::Receiver<
         let header = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
         auth_app.authorize(header).map(|()| req).map_err(tonic::Status::from)
     });
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &tls {
+        builder = builder.tls_config(tls.grpc())?;
+    }
+    builder
         .layer(tower::util::MapResponseLayer::new(crate::limits::oversized_is_resource_exhausted))
         .add_service(health_svc)
         .add_service(reflection)
