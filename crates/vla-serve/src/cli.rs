@@ -22,11 +22,17 @@ enum Command {
         args: crate::predict::PredictArgs,
         #[command(flatten)]
         remote: crate::client::RemoteArgs,
+        #[command(flatten)]
+        record: crate::record::RecordArgs,
     },
     /// Serve policies over REST and gRPC (no arguments: the built-in demo policy).
     Serve(crate::serve::ServeArgs),
     /// Time the decoder or a policy (optionally beside the PyTorch reference).
     Bench(crate::bench::BenchArgs),
+    /// Propose γ for a target trigger rate from recorded observations; writes a config copy.
+    Calibrate(crate::calibrate::CalibrateArgs),
+    /// Plot the layer-wise Action Entropy curves (SVG) with the γ line and triggering layers.
+    Trace(crate::trace_plot::TraceArgs),
 }
 
 /// `--trigger` values.
@@ -60,12 +66,25 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::Synth(a) => crate::synth::run(a),
-            Command::Predict { args, remote } => match remote.server.clone() {
-                Some(url) => crate::client::run(&args, &remote, &url),
-                None => crate::predict::run(args),
-            },
+            Command::Predict { args, remote, record } => predict(args, remote, record),
             Command::Serve(a) => crate::serve::run(a),
             Command::Bench(a) => crate::bench::run(a),
+            Command::Calibrate(a) => crate::calibrate::run(a),
+            Command::Trace(a) => crate::trace_plot::run(a),
         }
     }
+}
+
+/// `predict`, then `--record`: only observations that got an answer are kept.
+fn predict(args: crate::predict::PredictArgs, remote: crate::client::RemoteArgs, record: crate::record::RecordArgs) -> anyhow::Result<()> {
+    let step = (args.instruction.clone(), args.proprio.clone(), args.images.clone());
+    match remote.server.clone() {
+        Some(url) => crate::client::run(&args, &remote, &url)?,
+        None => crate::predict::run(args)?,
+    }
+    if let Some(dir) = &record.record {
+        let at = crate::record::append(dir, &step.0, step.1.as_deref(), &step.2)?;
+        tracing::info!(step = %at.display(), "recorded the observation");
+    }
+    Ok(())
 }

@@ -1,0 +1,107 @@
+//! `vla-serve trace`: run one observation (or a recorded folder of them) with a trace and
+//! draw the layer-wise entropy curves with the γ line ([`crate::plot`]).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use uaor::{Params, Trigger};
+use vla_models::policies::{Observation, Policy};
+
+use crate::config::Config;
+use crate::load::{load_policy, LoadChoices};
+
+#[derive(Args)]
+pub struct TraceArgs {
+    /// Checkpoint directory or `hf://org/repo` (or give `--config` and `--model`).
+    #[arg(long, conflicts_with = "config", required_unless_present = "config")]
+    checkpoint: Option<String>,
+    /// Serving config holding the model (its UaOR settings are the defaults here).
+    #[arg(long, requires = "model")]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    model: Option<String>,
+    /// PNG/JPEG images in camera order; repeat the flag (or give `--observations`).
+    #[arg(long = "image")]
+    images: Vec<PathBuf>,
+    #[arg(long, required_unless_present = "observations")]
+    instruction: Option<String>,
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    proprio: Option<Vec<f32>>,
+    /// Recorded observations (see `vla-serve predict --record`): one curve per step.
+    #[arg(long, conflicts_with_all = ["images", "instruction", "proprio"])]
+    observations: Option<PathBuf>,
+    /// Where the SVG goes.
+    #[arg(long)]
+    plot: PathBuf,
+    /// The threshold drawn and tested (default: the config's, else 0.8).
+    #[arg(long)]
+    gamma: Option<f32>,
+    /// Injection weight when `--trigger entropy` runs live.
+    #[arg(long)]
+    alpha: Option<f32>,
+    /// `none` (default) measures without injecting; `entropy` runs UaOR live at `--gamma`.
+    #[arg(long, value_enum, default_value = "none")]
+    trigger: crate::cli::TriggerArg,
+}
+
+pub fn run(a: TraceArgs) -> anyhow::Result<()> {
+    let observations = observations(&a)?;
+    let (policy, base, name) = policy(&a, observations.first().map_or(0, |o| o.images.len()))?;
+    let trigger = match a.trigger {
+        crate::cli::TriggerArg::None => Trigger::None,
+        crate::cli::TriggerArg::Entropy => Trigger::Entropy,
+        other => anyhow::bail!("--trigger {other:?}: the plot shows `none` or `entropy`"),
+    };
+    let params = Params { gamma: a.gamma.unwrap_or(base.gamma), alpha: a.alpha.unwrap_or(base.alpha), trigger, ..base };
+    params.validate()?;
+    let series = crate::calibrate::measure(policy.as_ref(), &observations, &params)?;
+    let num_layers = policy.info().num_layers;
+    let title = format!("{name}: layer-wise Action Entropy ({} trigger)", if trigger == Trigger::None { "no" } else { "entropy" });
+    let plot = crate::plot::Plot { title: &title, num_layers, gamma: params.gamma, window: params.window_for(num_layers), series: &series };
+    std::fs::write(&a.plot, plot.svg()).with_context(|| format!("writing {}", a.plot.display()))?;
+    let (points, above) = plot.counts();
+    println!("wrote {}: {} forward(s), {points} points, {above} above γ = {}", a.plot.display(), series.len(), params.gamma);
+    Ok(())
+}
+
+fn observations(a: &TraceArgs) -> anyhow::Result<Vec<Observation>> {
+    if let Some(dir) = &a.observations {
+        return crate::record::read_all(dir);
+    }
+    let images = a
+        .images
+        .iter()
+        .map(|p| {
+            let bytes = std::fs::read(p).with_context(|| format!("--image {}", p.display()))?;
+            crate::decode::decode_image(&bytes, &format!("--image {}", p.display()))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let instruction = a.instruction.clone().context("--instruction is required without --observations")?;
+    Ok(vec![Observation { images, proprio: a.proprio.clone(), instruction }])
+}
+
+/// The policy, its UaOR defaults, and a name for the title.
+fn policy(a: &TraceArgs, num_images: usize) -> anyhow::Result<(Box<dyn Policy>, Params, String)> {
+    if let (Some(path), Some(name)) = (&a.config, &a.model) {
+        let cfg = Config::load(path)?;
+        let model = cfg.models.iter().find(|m| &m.name == name).with_context(|| format!("{}: no model `{name}`", path.display()))?;
+        let policy = crate::loader::load(model, &|_| {})?;
+        return Ok((policy, crate::calibrate::base_params(model)?, name.clone()));
+    }
+    let spec = a.checkpoint.as_deref().context("give --checkpoint, or --config and --model")?;
+    let choices = LoadChoices {
+        dtype: candle_core::DType::F32,
+        unnorm_key: None,
+        num_images: Some(num_images).filter(|n| *n > 0),
+        center_crop: None,
+        default_uaor: None,
+        libero_gripper: false,
+        statistics: None,
+        tokenizer: None,
+        device: candle_core::Device::Cpu,
+    };
+    let policy = load_policy(spec, &choices)?;
+    let (base, family) = (policy.info().default_uaor.clone().unwrap_or_default(), policy.info().family.clone());
+    Ok((policy, base, family))
+}
