@@ -124,3 +124,62 @@ fn cogact_reproduces_a_chunk_from_its_initial_noise() {
         "--noise", f.join("../openvla-oft/expected.safetensors").to_str().unwrap(), "--json"]);
     assert!(!bad.status.success());
 }
+
+#[test]
+fn cogact_convert_writes_mmapable_shards_that_answer_identically() {
+    let f = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/cogact");
+    let scratch = tempfile::tempdir().unwrap();
+    let dir = scratch.path().join("CogACT-tiny");
+    std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
+    for name in ["config.json", "dataset_statistics.json", "tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "checkpoints/CogACT-tiny.pt"] {
+        std::fs::copy(f.join("tiny").join(name), dir.join(name)).unwrap();
+    }
+    let (img, noise) = (f.join("obs0.png"), f.join("obs0_noise.npy"));
+    let predict = |extra: &[&str]| {
+        let mut args = vec!["predict", "--checkpoint", dir.to_str().unwrap(), "--instruction", "Pick coke can", "--image", img.to_str().unwrap(),
+            "--noise", noise.to_str().unwrap(), "--gamma", "0.6", "--alpha", "0.05", "--trace", "--json"];
+        args.extend_from_slice(extra);
+        json_of(&run(&args))
+    };
+    let from_pt = predict(&[]);
+    check_dit_size_flag(&dir, &img);
+
+    let out = run(&["convert", "--checkpoint", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let shards: Vec<String> = String::from_utf8_lossy(&out.stdout).lines().map(str::to_string).collect();
+    assert!(!shards.is_empty() && shards.iter().all(|s| s.ends_with(".safetensors") && Path::new(s).is_file()), "{shards:?}");
+    assert!(dir.join("model.safetensors.index.json").is_file());
+    // With the .pt gone, the converted form alone answers bit for bit as the .pt did.
+    std::fs::remove_file(dir.join("checkpoints/CogACT-tiny.pt")).unwrap();
+    assert_eq!(predict(&[]), from_pt);
+}
+
+/// Without size fields and name in `config.json` the DiT size must come from the flag; a named
+/// size is then checked against the tensors.
+fn check_dit_size_flag(dir: &Path, img: &Path) {
+    let bare = dir.with_file_name("CogACT-unnamed");
+    std::fs::create_dir_all(bare.join("checkpoints")).unwrap();
+    for name in ["dataset_statistics.json", "tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "checkpoints/CogACT-tiny.pt"] {
+        std::fs::copy(dir.join(name), bare.join(name)).unwrap();
+    }
+    let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    for section in [cfg.as_object_mut().unwrap()] {
+        section.remove("action_model_type");
+        section.remove("action_model_args");
+    }
+    if let Some(vla) = cfg.get_mut("vla").and_then(|v| v.as_object_mut()) {
+        vla.remove("action_model_type");
+    }
+    std::fs::write(bare.join("config.json"), cfg.to_string()).unwrap();
+    let stderr = |extra: &[&str]| {
+        let mut args = vec!["predict", "--checkpoint", bare.to_str().unwrap(), "--instruction", "x", "--image", img.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let out = run(&args);
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let unnamed = stderr(&[]);
+    assert!(unnamed.contains("action_model_type"), "{unnamed}");
+    let named = stderr(&["--action-model-type", "DiT-S"]);
+    assert!(!named.contains("set action_model_type") && named.contains("action_model"), "the flag is used: {named}");
+}

@@ -27,6 +27,8 @@ enum Command {
     },
     /// Serve policies over REST and gRPC (no arguments: the built-in demo policy).
     Serve(crate::serve::ServeArgs),
+    /// Write a CogACT `.pt` checkpoint once as mmap-able sharded safetensors.
+    Convert(crate::convert::ConvertArgs),
     /// Time the decoder or a policy (optionally beside the PyTorch reference).
     Bench(crate::bench::BenchArgs),
     /// Propose γ for a target trigger rate from recorded observations; writes a config copy.
@@ -68,6 +70,7 @@ impl Cli {
             Command::Synth(a) => crate::synth::run(a),
             Command::Predict { args, remote, record } => predict(args, remote, record),
             Command::Serve(a) => crate::serve::run(a),
+            Command::Convert(a) => crate::convert::run(a),
             Command::Bench(a) => crate::bench::run(a),
             Command::Calibrate(a) => crate::calibrate::run(a),
             Command::Trace(a) => crate::trace_plot::run(a),

@@ -35,6 +35,10 @@ pub struct ServerConfig {
     /// PEM certificate chain and private key: both set = REST and gRPC speak TLS only.
     pub tls_cert: Option<std::path::PathBuf>,
     pub tls_key: Option<std::path::PathBuf>,
+    /// openpi-compatible websocket endpoint (msgpack-numpy, `/healthz`); absent = off.
+    pub openpi_addr: Option<SocketAddr>,
+    /// The model it answers for (optional when one model is served).
+    pub openpi_model: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -46,6 +50,8 @@ impl Default for ServerConfig {
             auth_token_env: None,
             tls_cert: None,
             tls_key: None,
+            openpi_addr: None,
+            openpi_model: None,
         }
     }
 }
@@ -141,6 +147,8 @@ pub struct ModelConfig {
     /// LLaVA-VLA: CALVIN's `statistics.yaml`, a directory holding one, or `hf://org/repo`
     /// (the official checkpoint ships none); absent = the checkpoint's own.
     pub statistics: Option<String>,
+    /// CogACT: `DiT-S` / `DiT-B` / `DiT-L`, overriding the checkpoint's `action_model_type`.
+    pub action_model_type: Option<String>,
     /// Per-session adaptive action ensemble (CogACT on SIMPLER); absent = off.
     pub ensemble: Option<EnsembleConfig>,
 }
@@ -211,6 +219,7 @@ impl Config {
                 tokenizer: None,
                 statistics: None,
                 ensemble: None,
+                action_model_type: None,
             }],
         }
     }
@@ -246,6 +255,13 @@ impl Config {
         }
         if self.models.is_empty() {
             return Err("key `models`: at least one model is required".into());
+        }
+        if let Some(m) = &self.server.openpi_model {
+            if !self.models.iter().any(|x| &x.name == m) {
+                return Err(format!("key `server.openpi_model`: no model named `{m}`"));
+            }
+        } else if self.server.openpi_addr.is_some() && self.models.len() > 1 {
+            return Err("key `server.openpi_model`: required with `openpi_addr` when several models are served".into());
         }
         let mut names = HashSet::new();
         for (i, m) in self.models.iter().enumerate() {

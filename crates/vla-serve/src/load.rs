@@ -24,11 +24,13 @@ pub struct LoadChoices {
     pub statistics: Option<PathBuf>,
     /// CogACT: a `tokenizer.json` when the checkpoint has none (the official repos ship none).
     pub tokenizer: Option<PathBuf>,
+    /// CogACT: `DiT-S` / `DiT-B` / `DiT-L`, overriding `config.json`.
+    pub action_model_type: Option<String>,
     pub device: candle_core::Device,
 }
 
 /// The family key of a checkpoint: its `model_type`, `cogact` for CogACT's config (which has
-/// none but names an `action_model_type`), `pi0` for openpi's converter config (none either,
+/// none but a `vla` recipe object), `pi0` for openpi's converter config (none either,
 /// but `paligemma_variant`) or LeRobot's (`"type": "pi0"`).
 fn model_type(dir: &Path) -> anyhow::Result<String> {
     let path = dir.join("config.json");
@@ -37,7 +39,9 @@ fn model_type(dir: &Path) -> anyhow::Result<String> {
     if let Some(m) = v.get("model_type").and_then(|m| m.as_str()) {
         return Ok(m.to_string());
     }
-    let family = if v.get("action_model_type").is_some() {
+    // Official CogACT configs hold only the training recipe under `vla` (the DiT size is the
+    // caller's); small checkpoints also name `action_model_type`.
+    let family = if v.get("action_model_type").is_some() || v.get("vla").is_some_and(|r| r.is_object()) {
         "cogact"
     } else if v.get("paligemma_variant").is_some() || v.get("type").and_then(|t| t.as_str()) == Some("pi0") {
         "pi0"
@@ -81,6 +85,7 @@ pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn 
                 unnorm_key: choices.unnorm_key.clone(),
                 tokenizer: choices.tokenizer.clone(),
                 default_uaor: choices.default_uaor.clone(),
+                action_model_type: choices.action_model_type.clone(),
                 ..CogactOptions::default()
             };
             Ok(Box::new(CogAct::load(&dir, opts).with_context(|| format!("loading CogACT from {}", dir.display()))?))

@@ -49,6 +49,10 @@ pub struct PredictArgs {
     /// CogACT: `tokenizer.json` to use when the checkpoint ships none.
     #[arg(long)]
     pub(crate) tokenizer: Option<PathBuf>,
+    /// CogACT: the action model size `DiT-S` / `DiT-B` / `DiT-L` (default: `config.json`'s,
+    /// else inferred from the tensors).
+    #[arg(long)]
+    pub(crate) action_model_type: Option<String>,
     /// Diffusion / flow heads: the initial noise, a float32 `.npy` of the model's noise shape
     /// (CogACT `[16, 7]`, π0 `[50, 32]`).
     #[arg(long)]
@@ -121,6 +125,7 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         libero_gripper: a.libero_gripper,
         statistics: a.statistics.clone(),
         tokenizer: a.tokenizer.clone(),
+        action_model_type: a.action_model_type.clone(),
         device: candle_core::Device::Cpu,
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;

@@ -34,6 +34,9 @@ pub struct ServeArgs {
     /// gRPC listen address (overrides the config); port 0 picks a free port.
     #[arg(long, env = "VLA_SERVE_GRPC_ADDR")]
     grpc_addr: Option<SocketAddr>,
+    /// openpi-compatible websocket address (overrides the config); port 0 picks a free port.
+    #[arg(long, env = "VLA_SERVE_OPENPI_ADDR")]
+    openpi_addr: Option<SocketAddr>,
     /// Check the config and exit without loading models.
     #[arg(long)]
     check: bool,
@@ -49,6 +52,9 @@ fn config(a: &ServeArgs) -> anyhow::Result<Config> {
     }
     if let Some(addr) = a.grpc_addr {
         cfg.server.grpc_addr = addr;
+    }
+    if let Some(addr) = a.openpi_addr {
+        cfg.server.openpi_addr = Some(addr);
     }
     Ok(cfg)
 }
@@ -73,15 +79,29 @@ async fn serve(cfg: Config) -> anyhow::Result<()> {
     let metrics = Arc::new(Metrics::default());
     let engine = Engine::start(&cfg, metrics.clone())?;
     let app = Arc::new(App { engine: engine.clone(), metrics, limits: cfg.limits.clone(), auth_token: cfg.auth_token()? });
+    let openpi = match cfg.server.openpi_addr {
+        Some(addr) => Some(TcpListener::bind(addr).await.with_context(|| format!("binding the openpi endpoint on {addr}"))?),
+        None => None,
+    };
     let (rest_addr, grpc_addr) = (rest.local_addr()?, grpc.local_addr()?);
+    let openpi_note = match &openpi {
+        Some(l) => format!(" openpi={}", l.local_addr()?),
+        None => String::new(),
+    };
     // One parseable line on stdout: scripts and tests read the bound ports from it.
-    println!("listening rest={rest_addr} grpc={grpc_addr}{}", if tls.is_some() { " tls=on" } else { "" });
+    println!("listening rest={rest_addr} grpc={grpc_addr}{openpi_note}{}", if tls.is_some() { " tls=on" } else { "" });
     tracing::info!(%rest_addr, %grpc_addr, models = cfg.models.len(), "serving; models load in the background");
 
     let (stop_tx, stop_rx) = watch::channel(false);
     tokio::spawn(wait_for_signal(stop_tx));
     let rest_task = tokio::spawn(serve_rest(rest, app.clone(), tls.clone(), stop_rx.clone()));
     let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), tls, stop_rx.clone()));
+    if let Some(listener) = openpi {
+        let router = crate::openpi::router(app.clone(), cfg.server.openpi_model.clone(), stop_rx.clone());
+        let stop = stop_rx.clone();
+        // Sessions end themselves on stop (after their current answer); the drain covers REST/gRPC.
+        tokio::spawn(async move { axum::serve(listener, router).with_graceful_shutdown(stopped(stop)).await });
+    }
     tokio::select! {
         r = drain(rest_task, grpc_task, stop_rx) => r?,
         // Nothing can ever be served: fail start-up (exit 1) with each model's reason.
@@ -197,7 +217,7 @@ async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls
         builder = builder.tls_config(tls.grpc())?;
     }
     builder
-        .layer(tower::util::MapResponseLayer::new(crate::limits::oversized_is_resource_exhausted))
+        .layer(tower::util::MapResponseLayer::new(crate::limits::transport_refusals_as_client_errors))
         .add_service(health_svc)
         .add_service(reflection)
         .add_service(reflection_alpha)

@@ -99,6 +99,7 @@ fn policy(a: &TraceArgs, num_images: usize) -> anyhow::Result<(Box<dyn Policy>, 
         libero_gripper: false,
         statistics: None,
         tokenizer: None,
+        action_model_type: None,
         device: candle_core::Device::Cpu,
     };
     let policy = load_policy(spec, &choices)?;
