@@ -2,7 +2,8 @@
 //! embedding space. Exact (erf) GELU between linears, as `nn.GELU()` computes.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+use crate::nn::Linear;
 
 use crate::nn::linear;
 

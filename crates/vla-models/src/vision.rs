@@ -8,7 +8,8 @@
 //! SigLIP's `attn_pool` are never loaded.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+use crate::nn::Linear;
 use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};

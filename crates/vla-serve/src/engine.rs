@@ -335,7 +335,9 @@ impl Batcher {
             Some(j) => j,
             None => self.rx.recv().ok()?,
         };
-        let max = self.limits.max_batch;
+        // A system BLAS picks kernels by row count: batch-mates would differ from solo runs in
+        // rounding, so with one each request runs alone.
+        let max = if vla_models::nn::blas::active() { 1 } else { self.limits.max_batch };
         let mut batch = vec![first];
         let mut i = 0;
         while i < self.pending.len() && batch.len() < max {

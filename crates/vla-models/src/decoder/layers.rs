@@ -1,7 +1,8 @@
 //! The building blocks of one decoder layer, on HF tensor names.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+use crate::nn::Linear;
 
 use crate::nn::linear_b;
 

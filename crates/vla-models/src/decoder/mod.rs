@@ -11,7 +11,8 @@ mod layers;
 mod mask;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
+use crate::nn::Linear;
 use uaor::{Controller, Site};
 
 pub use config::{Activation, Arch, DecoderConfig};

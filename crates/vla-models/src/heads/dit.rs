@@ -9,7 +9,8 @@
 use std::collections::BTreeSet;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+use crate::nn::Linear;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::get_checked;

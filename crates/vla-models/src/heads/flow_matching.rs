@@ -4,7 +4,8 @@
 //! embedding of the flow time), integrated by Euler steps from t = 1 (noise) towards t = 0.
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+use crate::nn::Linear;
 
 use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, KvCache, LmHead};
 use crate::nn::linear;

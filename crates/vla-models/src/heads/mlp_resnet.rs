@@ -4,7 +4,8 @@
 //! LayerNorm → Linear → A. LayerNorm eps is torch's default 1e-5.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{LayerNorm, Linear, VarBuilder};
+use candle_nn::{LayerNorm, VarBuilder};
+use crate::nn::Linear;
 
 use crate::nn::{layer_norm, linear};
 

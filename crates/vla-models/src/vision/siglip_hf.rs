@@ -4,7 +4,8 @@
 //! without `post_layernorm` (LLaVA deletes the last layer and reads `hidden_states[-1]`).
 
 use candle_core::{DType, Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, VarBuilder};
+use crate::nn::Linear;
 use serde::Deserialize;
 
 use crate::nn::{get, layer_norm, linear};

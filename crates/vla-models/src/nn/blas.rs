@@ -1,0 +1,137 @@
+//! An opt-in system BLAS for the CPU f32 matmuls of every `Linear`: set `VLA_SERVE_BLAS` to a
+//! `cblas_sgemm` library (Intel MKL's `libmkl_rt.so`, or OpenBLAS). It is loaded once, at
+//! run time, so builds need nothing installed. Candle's own GEMM stays the default: a BLAS
+//! may pick kernels by row count, so batched answers then equal solo ones to f32 rounding,
+//! not bit for bit.
+
+use std::sync::OnceLock;
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+
+/// `cblas_sgemm(order, transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)`.
+type Sgemm = unsafe extern "C" fn(i32, i32, i32, i32, i32, i32, f32, *const f32, i32, *const f32, i32, f32, *mut f32, i32);
+
+const ROW_MAJOR: i32 = 101;
+const NO_TRANS: i32 = 111;
+const TRANS: i32 = 112;
+/// MKL's GNU OpenMP threading layer (libgomp ships with gcc; Intel's libiomp5 may be absent).
+const MKL_THREADING_GNU: i32 = 3;
+
+pub struct Blas {
+    sgemm: Sgemm,
+    /// Keeps the symbols valid for the process.
+    _lib: libloading::Library,
+}
+
+static BLAS: OnceLock<Option<Blas>> = OnceLock::new();
+
+/// The library named by `VLA_SERVE_BLAS`, loaded on first use; `None` when unset or unloadable
+/// (logged once).
+pub fn get() -> Option<&'static Blas> {
+    BLAS.get_or_init(|| {
+        let path = std::env::var("VLA_SERVE_BLAS").ok().filter(|p| !p.is_empty())?;
+        match Blas::load(&path) {
+            Ok(b) => {
+                tracing::info!(library = %path, "CPU f32 matmuls use the system BLAS");
+                Some(b)
+            }
+            Err(e) => {
+                tracing::warn!(library = %path, error = %e, "VLA_SERVE_BLAS could not be loaded; using candle's GEMM");
+                None
+            }
+        }
+    })
+    .as_ref()
+}
+
+impl Blas {
+    fn load(path: &str) -> Result<Self, libloading::Error> {
+        // SAFETY: loading a BLAS runs its initialisers, which have no preconditions; the
+        // symbol types are the CBLAS / MKL service ABI.
+        unsafe {
+            let lib = libloading::Library::new(path)?;
+            if let Ok(layer) = lib.get::<unsafe extern "C" fn(i32) -> i32>(b"MKL_Set_Threading_Layer\0") {
+                layer(MKL_THREADING_GNU);
+            }
+            let sgemm = *lib.get::<Sgemm>(b"cblas_sgemm\0")?;
+            Ok(Self { sgemm, _lib: lib })
+        }
+    }
+
+    /// `x [.., K] · wᵀ` for `w [N, K]` (a torch Linear's weight), both f32 on the CPU.
+    pub fn linear(&'static self, x: &Tensor, w: &Tensor) -> candle_core::Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let k = *dims.last().ok_or_else(|| candle_core::Error::Msg("linear of a scalar".into()))?;
+        let m: usize = dims[..dims.len() - 1].iter().product();
+        let y = x.reshape((m, k))?.contiguous()?.apply_op2_no_bwd(&w.contiguous()?, &XwT(self))?;
+        let mut out = dims;
+        if let Some(last) = out.last_mut() {
+            *last = w.dim(0)?;
+        }
+        y.reshape(out)
+    }
+}
+
+/// The custom op: row-major `x [M, K]` times the transpose of `w [N, K]`.
+struct XwT(&'static Blas);
+
+impl CustomOp2 for XwT {
+    fn name(&self) -> &'static str {
+        "blas-sgemm-xwt"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (x, w) = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(w)) => (x, w),
+            _ => return Err(candle_core::Error::Msg("blas linear: f32 only".into())),
+        };
+        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            return Err(candle_core::Error::Msg("blas linear: contiguous inputs only".into()));
+        };
+        let ((m, k), (n, k2)) = (l1.shape().dims2()?, l2.shape().dims2()?);
+        if k != k2 {
+            return Err(candle_core::Error::Msg(format!("blas linear: x [{m}, {k}] vs w [{n}, {k2}]")));
+        }
+        let (x, w) = (&x[x0..x1], &w[w0..w1]);
+        let mut c = vec![0f32; m * n];
+        let int = |v: usize| i32::try_from(v).map_err(|_| candle_core::Error::Msg(format!("blas linear: {v} exceeds i32")));
+        let (mi, ni, ki) = (int(m)?, int(n)?, int(k)?);
+        // SAFETY: the slices hold exactly m·k, n·k and m·n f32 values in row-major order, as
+        // the leading dimensions k, k and n say.
+        unsafe { (self.0.sgemm)(ROW_MAJOR, NO_TRANS, TRANS, mi, ni, ki, 1.0, x.as_ptr(), ki, w.as_ptr(), ki, 0.0, c.as_mut_ptr(), ni) };
+        Ok((CpuStorage::F32(c), Shape::from((m, n))))
+    }
+}
+
+/// Whether CPU f32 matmuls go through the system BLAS (so batching is exact only to rounding).
+pub fn active() -> bool {
+    get().is_some()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn blas_linear_matches_candle_to_f32_rounding() -> candle_core::Result<()> {
+        let Some(b) = get() else {
+            eprintln!("notice: VLA_SERVE_BLAS is unset or unloadable; the BLAS path is not exercised");
+            return Ok(());
+        };
+        let dev = Device::Cpu;
+        // Odd sizes, a 3-D input and a strided (transposed) one.
+        let x = Tensor::randn(0f32, 1.0, (3, 37, 129), &dev)?;
+        let w = Tensor::randn(0f32, 1.0, (65, 129), &dev)?;
+        let want = x.broadcast_matmul(&w.t()?)?;
+        let got = b.linear(&x, &w)?;
+        assert_eq!(got.dims(), [3, 37, 65]);
+        let err = (got - &want)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        let scale = want.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(err / scale < 1e-5, "relative error {}", err / scale);
+        let xt = Tensor::randn(0f32, 1.0, (129, 5), &dev)?.t()?;
+        let err = (b.linear(&xt, &w)? - xt.matmul(&w.t()?)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(err < 1e-3, "strided input: {err}");
+        Ok(())
+    }
+}

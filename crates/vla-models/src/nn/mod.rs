@@ -1,0 +1,66 @@
+//! Layer constructors whose load errors name the tensor with its expected and found shape
+//! (candle's own say only `cannot find tensor <name>`).
+
+pub mod blas;
+
+use candle_core::{DType, Module, Tensor};
+use candle_nn::{LayerNorm, VarBuilder};
+
+use crate::checkpoint::get_checked;
+use crate::Result;
+
+pub fn get(vb: &VarBuilder, shape: &[usize], name: &str) -> Result<Tensor> {
+    get_checked(vb, shape, name)
+}
+
+/// `Linear` from `weight` `[out, in]` and, when `bias`, `bias` `[out]`.
+pub fn linear_b(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    let w = get(&vb, &[out, inp], "weight")?;
+    let b = if bias { Some(get(&vb, &[out], "bias")?) } else { None };
+    Ok(Linear::new(w, b))
+}
+
+pub fn linear(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
+    linear_b(inp, out, true, vb)
+}
+
+/// torch `LayerNorm` (weight and bias).
+pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
+    Ok(LayerNorm::new(get(&vb, &[size], "weight")?, get(&vb, &[size], "bias")?, eps))
+}
+
+/// torch's `Linear` (`x · wᵀ + b`): candle's, or the opt-in system BLAS ([`blas`]) for CPU f32.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    inner: candle_nn::Linear,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { inner: candle_nn::Linear::new(weight, bias) }
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        self.inner.weight()
+    }
+
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.inner.bias()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let w = self.inner.weight();
+        match blas::get() {
+            Some(b) if x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 => {
+                let y = b.linear(x, w)?;
+                match self.inner.bias() {
+                    Some(bias) => y.broadcast_add(bias),
+                    None => Ok(y),
+                }
+            }
+            _ => self.inner.forward(x),
+        }
+    }
+}
