@@ -59,13 +59,13 @@ fn bodies(dir: &Path) -> Vec<Value> {
 /// Records 3 observations through a running server with `predict --server --record`.
 async fn record_through_server(config: &str, obs: &Path, tmp: &Path) {
     let server = Server::with_config(config).ready().await;
-    for i in 0..3 {
+    for (i, instruction) in INSTRUCTIONS.iter().take(3).enumerate() {
         let (a, b) = (tmp.join(format!("rec{i}_a.png")), tmp.join(format!("rec{i}_b.png")));
         std::fs::write(&a, png(224, 224, 100 + i as u8)).unwrap();
         std::fs::write(&b, png(224, 224, 200 + i as u8)).unwrap();
         let p: Vec<String> = proprio(-0.1 * i as f32).iter().map(f32::to_string).collect();
         let grpc = server.grpc.clone();
-        let args = ["predict", "--server", &grpc, "--instruction", INSTRUCTIONS[i], "--image", s(&a), "--image", s(&b), "--proprio", &p.join(","), "--json", "--record", s(obs)];
+        let args = ["predict", "--server", &grpc, "--instruction", instruction, "--image", s(&a), "--image", s(&b), "--proprio", &p.join(","), "--json", "--record", s(obs)];
         ok(run(&args));
     }
     assert_eq!(std::fs::read_dir(obs).unwrap().count(), 3, "one step folder per answered predict");

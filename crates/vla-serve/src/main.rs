@@ -11,6 +11,7 @@ mod cli;
 mod client;
 mod compat;
 mod config;
+mod dashboard;
 mod convert;
 mod decode;
 mod demo;

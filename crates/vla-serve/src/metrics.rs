@@ -63,6 +63,20 @@ struct Inner {
 #[derive(Default)]
 pub struct Metrics {
     inner: Mutex<Inner>,
+    /// The dashboard's live chart: each model's last few traces.
+    pub recent: crate::dashboard::Recent,
+}
+
+/// One model's UaOR and latency counters, for the dashboard.
+pub struct Usage {
+    pub samples: u64,
+    /// Injections per layer, `0 .. max layer seen`.
+    pub injections: Vec<u64>,
+    pub latency_bounds: &'static [f64],
+    /// Requests per latency bucket (not cumulative), the last one past the largest bound.
+    pub latency_counts: Vec<u64>,
+    pub latency_count: u64,
+    pub latency_sum: f64,
 }
 
 fn escape(v: &str) -> String {
@@ -110,11 +124,26 @@ impl Metrics {
             PolicyTrace::Single(t) => t.layers.iter().collect(),
             PolicyTrace::Steps { steps } => steps.iter().flat_map(|s| &s.layers).collect(),
         };
+        self.recent.push(model, trace);
         let mut m = self.lock();
         *m.uaor_samples.entry(model.into()).or_default() += 1;
         for l in layers.into_iter().filter(|l| l.injected) {
             *m.injections.entry((model.into(), l.layer)).or_default() += 1;
         }
+    }
+
+    /// `model`'s counters; total request latency.
+    pub fn usage(&self, model: &str) -> Usage {
+        let m = self.lock();
+        let mut injections = Vec::new();
+        for ((_, layer), n) in m.injections.iter().filter(|((name, _), _)| name == model) {
+            injections.resize(injections.len().max(layer + 1), 0);
+            injections[*layer] = *n;
+        }
+        let h = m.latency.get(&(model.to_string(), "total")).cloned().unwrap_or_else(|| Histogram::new(&LATENCY_BUCKETS));
+        let cumulative = h.counts.iter().copied().chain([h.count]);
+        let latency_counts = cumulative.scan(0, |prev, c| Some(c - std::mem::replace(prev, c))).collect();
+        Usage { samples: m.uaor_samples.get(model).copied().unwrap_or(0), injections, latency_bounds: h.bounds, latency_counts, latency_count: h.count, latency_sum: h.sum }
     }
 
     /// The exposition text; `ready` lists each model's readiness.

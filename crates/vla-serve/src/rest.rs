@@ -29,11 +29,13 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/act", post(crate::compat::act))
         .route("/v1/models", get(list_models))
         .route("/v1/models/{name}", get(get_model))
+        .route("/v1/dashboard", get(crate::dashboard::stats))
         .route_layer(middleware::from_fn_with_state(app.clone(), auth));
     Router::new()
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
+        .merge(crate::dashboard::pages())
         .merge(guarded)
         .fallback(|| async { ServeError::new(Code::NotFound, "no such route") })
         .with_state(app)
