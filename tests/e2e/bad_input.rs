@@ -399,3 +399,59 @@ async fn a_wrong_or_missing_token_is_refused_on_both_apis() {
     })
     .await
 }
+
+/// Sends arbitrary bytes as a gRPC message (no protobuf encoding on the client side).
+#[derive(Clone, Copy, Default)]
+struct RawCodec;
+struct RawBytes;
+
+impl tonic::codec::Encoder for RawBytes {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(&mut self, item: Vec<u8>, dst: &mut tonic::codec::EncodeBuf<'_>) -> Result<(), tonic::Status> {
+        prost::bytes::BufMut::put_slice(dst, &item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawBytes {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn decode(&mut self, src: &mut tonic::codec::DecodeBuf<'_>) -> Result<Option<Vec<u8>>, tonic::Status> {
+        let mut v = vec![0; prost::bytes::Buf::remaining(src)];
+        prost::bytes::Buf::copy_to_slice(src, &mut v);
+        Ok(Some(v))
+    }
+}
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawBytes;
+    type Decoder = RawBytes;
+    fn encoder(&mut self) -> RawBytes {
+        RawBytes
+    }
+    fn decoder(&mut self) -> RawBytes {
+        RawBytes
+    }
+}
+
+#[tokio::test]
+async fn malformed_protobuf_is_invalid_argument_and_the_server_keeps_serving() {
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let channel = tonic::transport::Channel::from_shared(s.grpc.clone()).unwrap().connect().await.unwrap();
+        let mut raw = tonic::client::Grpc::new(channel);
+        for (name, bytes) in [("invalid wire type", vec![0x0f, 0xff, 0xff]), ("truncated field", vec![0x0a, 0x80]), ("length past the end", vec![0x0a, 0x7f, 0x01])] {
+            raw.ready().await.unwrap();
+            let path = tonic::codegen::http::uri::PathAndQuery::from_static("/vla.v1.PolicyService/Predict");
+            let e = raw.unary(tonic::Request::new(bytes), path, RawCodec).await.unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{name}: {e:?}");
+            assert!(e.message().contains("decode"), "{name}: {}", e.message());
+        }
+        let mut g = grpc_client(&s).await;
+        assert!(g.predict(pb::PredictRequest { observation: Some(observation(0)) }).await.is_ok());
+    })
+    .await
+}

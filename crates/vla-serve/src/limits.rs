@@ -1,20 +1,20 @@
-//! Request-size limits as the transports enforce them, answered with the codes the API
-//! promises.
+//! Request-size limits as the transports enforce them, and transport-level refusals answered
+//! with the codes the API promises.
 
 use tonic::codegen::http;
 
-/// tonic refuses a gRPC message over `max_decoding_message_size` with OUT_OF_RANGE; the API
-/// answers an over-limit request with RESOURCE_EXHAUSTED (REST: 413), so rewrite that one
-/// status. Such a refusal is always trailers-only (the body was never decoded), so the status
-/// is in the response headers.
-pub fn oversized_is_resource_exhausted<B>(mut resp: http::Response<B>) -> http::Response<B> {
-    const OUT_OF_RANGE: &str = "11";
-    const RESOURCE_EXHAUSTED: &str = "8";
+/// tonic refuses a request it cannot decode before any handler runs: a message over
+/// `max_decoding_message_size` as OUT_OF_RANGE, bytes that are not the request message as
+/// INTERNAL. Both are the client's fault, so answer them as the API promises:
+/// RESOURCE_EXHAUSTED (REST: 413) and INVALID_ARGUMENT (REST: 400). Such refusals are
+/// trailers-only (nothing was decoded), so the status is in the response headers.
+pub fn transport_refusals_as_client_errors<B>(mut resp: http::Response<B>) -> http::Response<B> {
+    const RULES: [(&str, &str, &str); 2] = [("11", "message length too large", "8"), ("13", "failed to decode Protobuf message", "3")];
     let h = resp.headers();
-    let too_large = h.get("grpc-status").is_some_and(|v| v == OUT_OF_RANGE)
-        && h.get("grpc-message").and_then(|m| m.to_str().ok()).is_some_and(|m| m.replace("%20", " ").contains("message length too large"));
-    if too_large {
-        resp.headers_mut().insert("grpc-status", http::HeaderValue::from_static(RESOURCE_EXHAUSTED));
+    let status = h.get("grpc-status").and_then(|v| v.to_str().ok()).unwrap_or("");
+    let message = h.get("grpc-message").and_then(|m| m.to_str().ok()).map(|m| m.replace("%20", " ")).unwrap_or_default();
+    if let Some((_, _, to)) = RULES.iter().find(|(from, text, _)| status == *from && message.contains(text)) {
+        resp.headers_mut().insert("grpc-status", http::HeaderValue::from_static(to));
     }
     resp
 }
@@ -48,12 +48,16 @@ mod tests {
     }
 
     #[test]
-    fn only_the_size_refusal_is_rewritten() {
-        let r = oversized_is_resource_exhausted(response("11", "Error,%20decoded%20message%20length%20too%20large:%20found%209%20bytes"));
+    fn only_the_decoding_refusals_are_rewritten() {
+        let r = transport_refusals_as_client_errors(response("11", "Error,%20decoded%20message%20length%20too%20large:%20found%209%20bytes"));
         assert_eq!(r.headers()["grpc-status"], "8");
-        let r = oversized_is_resource_exhausted(response("11", "index out of range"));
+        let r = transport_refusals_as_client_errors(response("13", "failed%20to%20decode%20Protobuf%20message:%20invalid%20wire%20type"));
+        assert_eq!(r.headers()["grpc-status"], "3");
+        let r = transport_refusals_as_client_errors(response("11", "index out of range"));
         assert_eq!(r.headers()["grpc-status"], "11");
-        let r = oversized_is_resource_exhausted(response("3", "message length too large"));
+        let r = transport_refusals_as_client_errors(response("13", "the model panicked"));
+        assert_eq!(r.headers()["grpc-status"], "13");
+        let r = transport_refusals_as_client_errors(response("3", "message length too large"));
         assert_eq!(r.headers()["grpc-status"], "3");
     }
 }

@@ -92,6 +92,12 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ServeResult<T
     })
 }
 
+/// A `/v1/predict` body as the model it names and the shared request input (also the fuzz
+/// target's entry point, `fuzz/fuzz_targets/decoders.rs`).
+pub fn decode_predict_body(bytes: &[u8]) -> ServeResult<(Option<String>, RequestInput)> {
+    parse_json::<PredictBody>(bytes)?.into_input()
+}
+
 pub fn client_deadline(headers: &HeaderMap) -> ServeResult<Option<Duration>> {
     let Some(v) = headers.get(DEADLINE_HEADER) else { return Ok(None) };
     let ms: u64 = v.to_str().ok().and_then(|s| s.trim().parse().ok()).ok_or_else(|| ServeError::invalid(DEADLINE_HEADER, "expected milliseconds"))?;
@@ -207,7 +213,7 @@ fn answer_json(a: &Answer) -> Value {
 
 async fn predict(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Result<Json<Value>, ServeError> {
     let bytes = read_body(&app, &headers, body).await?;
-    let (model, input) = parse_json::<PredictBody>(&bytes)?.into_input()?;
+    let (model, input) = decode_predict_body(&bytes)?;
     let answer = app.predict(model.as_deref(), input, client_deadline(&headers)?, "rest").await?;
     Ok(Json(answer_json(&answer)))
 }
