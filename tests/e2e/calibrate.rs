@@ -111,6 +111,15 @@ async fn calibrated_gamma_hits_the_target_rate_on_the_server() {
         assert!((rate - target).abs() <= 1.0 / num_layers as f64, "rate {rate} at γ {gamma}, target {target}, {num_layers} layers");
         assert!((rate - report["rate"].as_f64().unwrap()).abs() < 1e-9, "server rate {rate} vs calibrate's {}", report["rate"]);
         assert_eq!(report["decisions"].as_u64().unwrap() as usize, decisions);
+
+        // `trace --config` draws the calibrated γ and marks the same share of deciding points.
+        let cal_path = tmp.path().join("calibrated.toml");
+        let plot = tmp.path().join("calibrated.svg");
+        ok(run(&["trace", "--config", s(&cal_path), "--model", "demo", "--observations", s(&obs), "--plot", s(&plot)]));
+        let (series, points, drawn_gamma) = svg_points(&plot);
+        assert_eq!((series, drawn_gamma as f32), (14, gamma as f32));
+        let marked = points.iter().filter(|p| p.2).count();
+        assert_eq!(marked, above, "the plot marks the decisions above γ");
     })
     .await
 }

@@ -101,7 +101,7 @@ impl Plot<'_> {
 
     fn legend(&self, s: &mut String) {
         let (n, t) = self.counts();
-        let text = format!("{} forward(s), {n} points, {t} above γ (filled: triggers the next layer)", self.series.len());
+        let text = format!("{} forward(s), {n} points, {t} triggering (filled: above γ at a deciding layer)", self.series.len());
         let _ = writeln!(s, r##"<text class="legend" x="{}" y="{}" fill="#555555">{}</text>"##, LEFT + 6.0, TOP + 12.0, escape(&text));
     }
 }

@@ -57,11 +57,12 @@ pub fn run(a: TraceArgs) -> anyhow::Result<()> {
     params.validate()?;
     let series = crate::calibrate::measure(policy.as_ref(), &observations, &params)?;
     let num_layers = policy.info().num_layers;
-    let title = format!("{name}: layer-wise Action Entropy ({} trigger)", if trigger == Trigger::None { "no" } else { "entropy" });
+    let mode = if trigger == Trigger::None { "measured, nothing injected".to_string() } else { format!("UaOR live, α = {}", params.alpha) };
+    let title = format!("{name}: layer-wise Action Entropy ({mode})");
     let plot = crate::plot::Plot { title: &title, num_layers, gamma: params.gamma, window: params.window_for(num_layers), series: &series };
     std::fs::write(&a.plot, plot.svg()).with_context(|| format!("writing {}", a.plot.display()))?;
     let (points, above) = plot.counts();
-    println!("wrote {}: {} forward(s), {points} points, {above} above γ = {}", a.plot.display(), series.len(), params.gamma);
+    println!("wrote {}: {} forward(s), {points} points, {above} triggering at γ = {}", a.plot.display(), series.len(), params.gamma);
     Ok(())
 }
 
