@@ -85,7 +85,7 @@ async fn calibrated_gamma_hits_the_target_rate_on_the_server() {
         std::fs::write(&cfg_path, &config).unwrap();
         let out_path = tmp.path().join("calibrated.toml");
         let target = 0.3;
-        let report: Value = serde_json::from_str(&ok(run(&["calibrate", "--config", s(&cfg_path), "--model", "demo", "--observations", s(&obs), "--target-rate", "0.3", "--out", s(&out_path), "--json"]))).unwrap();
+        let report: Value = serde_json::from_str(&ok(run(&["calibrate", "--config", s(&cfg_path), "--model", "demo", "--observations", s(&obs), "--target-rate", "0.3", "--out", s(&out_path), "--json", "--verify"]))).unwrap();
         let gamma = report["gamma"].as_f64().unwrap();
         let calibrated = std::fs::read_to_string(&out_path).unwrap();
         assert!(calibrated.contains("# calibration test config") && calibrated.contains("# the tiny model") && calibrated.contains("alpha = 0.07"), "{calibrated}");
@@ -111,6 +111,17 @@ async fn calibrated_gamma_hits_the_target_rate_on_the_server() {
         assert!((rate - target).abs() <= 1.0 / num_layers as f64, "rate {rate} at γ {gamma}, target {target}, {num_layers} layers");
         assert!((rate - report["rate"].as_f64().unwrap()).abs() < 1e-9, "server rate {rate} vs calibrate's {}", report["rate"]);
         assert_eq!(report["decisions"].as_u64().unwrap() as usize, decisions);
+
+        // `--verify`'s live rate is what the server does with the calibrated config's defaults.
+        let mut fired = 0;
+        for mut body in bodies(&obs) {
+            body.as_object_mut().unwrap().remove("uaor");
+            let (status, v) = post(&client, &format!("{}/v1/predict", server.rest), &body).await;
+            assert_eq!(status, 200, "{v}");
+            fired += v["trace"]["layers"].as_array().unwrap().iter().filter(|l| l["injected"] == true).count();
+        }
+        assert!(fired > 0);
+        assert!((fired as f64 / decisions as f64 - report["live_rate"].as_f64().unwrap()).abs() < 1e-9, "{fired} fired vs {}", report["live_rate"]);
 
         // `trace --config` draws the calibrated γ and marks the same share of deciding points.
         let cal_path = tmp.path().join("calibrated.toml");

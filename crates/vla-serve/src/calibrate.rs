@@ -34,6 +34,10 @@ pub struct CalibrateArgs {
     /// Print the report as one JSON object instead of tables.
     #[arg(long)]
     json: bool,
+    /// Also rerun with injection on at the proposed γ (the config's α) and report the share
+    /// of decisions that fired then (injection shifts the later layers' entropies).
+    #[arg(long)]
+    verify: bool,
 }
 
 /// Per-layer Action Entropy at the deciding layers, one column per layer.
@@ -80,24 +84,26 @@ pub struct Report {
     pub histogram: Vec<usize>,
     pub layers: Vec<LayerStats>,
     pub windows: Vec<WindowStats>,
+    /// `--verify`: the rate with injection on at `gamma`.
+    pub live_rate: Option<f64>,
 }
 
 const HIST_BINS: usize = 20;
 
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     anyhow::ensure!((0.0..=1.0).contains(&a.target_rate), "--target-rate {} is not in [0, 1]", a.target_rate);
-    let cfg = Config::load(&a.config)?;
-    let model = cfg.models.iter().find(|m| m.name == a.model).with_context(|| {
-        let names: Vec<&str> = cfg.models.iter().map(|m| m.name.as_str()).collect();
-        format!("{}: no model `{}` (models: {})", a.config.display(), a.model, names.join(", "))
-    })?;
+    let model = configured_model(&a.config, &a.model)?;
     let observations = crate::record::read_all(&a.observations)?;
-    let policy = crate::loader::load(model, &|_| {})?;
-    let base = base_params(model)?;
+    let policy = crate::loader::load(&model, &|_| {})?;
+    let base = base_params(&model)?;
     let series = measure(policy.as_ref(), &observations, &Params { trigger: Trigger::None, ..base.clone() })?;
     let num_layers = policy.info().num_layers;
     let samples = Samples::collect(&series, base.window_for(num_layers), num_layers);
-    let report = report(&a.model, observations.len(), num_layers, &samples, a.target_rate)?;
+    let mut report = report(&a.model, observations.len(), num_layers, &samples, a.target_rate)?;
+    if a.verify {
+        let live = measure(policy.as_ref(), &observations, &Params { gamma: report.gamma, trigger: Trigger::Entropy, ..base.clone() })?;
+        report.live_rate = Some(fired_rate(&live, &samples.layers));
+    }
     let out = a.out.clone().unwrap_or_else(|| default_out(&a.config));
     write_config(&a.config, &out, &a.model, report.gamma)?;
     if a.json {
@@ -107,6 +113,13 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         println!("wrote {} with models[name = {:?}].uaor.gamma = {}", out.display(), a.model, report.gamma);
     }
     Ok(())
+}
+
+/// The `[[models]]` entry named `name` of the config at `path`.
+pub(crate) fn configured_model(path: &Path, name: &str) -> anyhow::Result<ModelConfig> {
+    let cfg = Config::load(path)?;
+    let names: Vec<String> = cfg.models.iter().map(|m| m.name.clone()).collect();
+    cfg.models.into_iter().find(|m| m.name == name).with_context(|| format!("{}: no model `{name}` (models: {})", path.display(), names.join(", ")))
 }
 
 /// The model's configured UaOR parameters (window, top-K), or the spec defaults when off.
@@ -151,6 +164,12 @@ impl Samples {
     fn all(&self) -> Vec<f32> {
         self.values.iter().flatten().copied().collect()
     }
+}
+
+/// Share of (forward, deciding layer) pairs whose decision injected into the next layer.
+pub fn fired_rate(series: &[uaor::Trace], deciding: &[usize]) -> f64 {
+    let fired = series.iter().flat_map(|t| &t.layers).filter(|l| l.injected && l.layer > 0 && deciding.contains(&(l.layer - 1))).count();
+    fired as f64 / (series.len() * deciding.len()).max(1) as f64
 }
 
 /// Share of `values` strictly above `gamma` (the trigger's test).
@@ -263,6 +282,7 @@ pub fn report(model: &str, observations: usize, num_layers: usize, samples: &Sam
         histogram: histogram(&all),
         layers: samples.layers.iter().zip(&samples.values).map(|(l, v)| layer_stats(*l, v, gamma)).collect(),
         windows: windows(samples, gamma, target),
+        live_rate: None,
     })
 }
 
@@ -288,6 +308,9 @@ pub fn render(r: &Report) -> String {
         let _ = writeln!(s, "  [{lo:.2}, {:.2}) {c:>6} {bar}", lo + 1.0 / HIST_BINS as f32);
     }
     let _ = writeln!(s, "\nproposed gamma = {} -> rate {:.1}% (target {:.1}%)", r.gamma, r.rate * 100.0, r.target_rate * 100.0);
+    if let Some(live) = r.live_rate {
+        let _ = writeln!(s, "with injection on at that gamma: {:.1}% of decisions fired", live * 100.0);
+    }
     s
 }
 

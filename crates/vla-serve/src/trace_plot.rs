@@ -8,7 +8,6 @@ use clap::Args;
 use uaor::{Params, Trigger};
 use vla_models::policies::{Observation, Policy};
 
-use crate::config::Config;
 use crate::load::{load_policy, LoadChoices};
 
 #[derive(Args)]
@@ -85,10 +84,9 @@ fn observations(a: &TraceArgs) -> anyhow::Result<Vec<Observation>> {
 /// The policy, its UaOR defaults, and a name for the title.
 fn policy(a: &TraceArgs, num_images: usize) -> anyhow::Result<(Box<dyn Policy>, Params, String)> {
     if let (Some(path), Some(name)) = (&a.config, &a.model) {
-        let cfg = Config::load(path)?;
-        let model = cfg.models.iter().find(|m| &m.name == name).with_context(|| format!("{}: no model `{name}`", path.display()))?;
-        let policy = crate::loader::load(model, &|_| {})?;
-        return Ok((policy, crate::calibrate::base_params(model)?, name.clone()));
+        let model = crate::calibrate::configured_model(path, name)?;
+        let policy = crate::loader::load(&model, &|_| {})?;
+        return Ok((policy, crate::calibrate::base_params(&model)?, name.clone()));
     }
     let spec = a.checkpoint.as_deref().context("give --checkpoint, or --config and --model")?;
     let choices = LoadChoices {
