@@ -6,14 +6,17 @@
 //! seeded noise; Pillow's resize, the schedule, the ensemble; the converted safetensors form;
 //! load and request errors.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use serde::Deserialize;
+use common::{fixed_noise, fixture, load_png, noise_and_seed, NoiseSpec};
 use vla_models::heads::dit::{cosine_betas, ddim_timesteps, section_timesteps};
 use vla_models::heads::{SamplerKind, SamplingConfig};
-use vla_models::image::{resize_bicubic_pil, RgbImage};
+use vla_models::image::resize_bicubic_pil;
 use vla_models::policies::cogact::{convert_checkpoint, AdaptiveEnsembler, CogAct, CogactOptions};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 
@@ -57,14 +60,6 @@ struct Obs {
     cases: Vec<Case>,
 }
 
-/// `"fixed"` (the stored noise) or `{"seed": N}`.
-#[derive(Deserialize, Clone)]
-#[serde(untagged)]
-enum NoiseSpec {
-    Seed { seed: u64 },
-    Fixed(#[allow(dead_code)] String),
-}
-
 #[derive(Deserialize, Clone)]
 struct Case {
     name: String,
@@ -79,21 +74,18 @@ struct Case {
     injected: Option<Vec<bool>>,
 }
 
+const FAMILY: &str = "cogact";
+
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/cogact")
+    fixture(FAMILY)
 }
 
 fn expected() -> Result<Expected> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(root().join("expected.json"))?)?)
+    common::expected(FAMILY)
 }
 
 fn tensors() -> Result<std::collections::HashMap<String, Tensor>> {
-    Ok(candle_core::safetensors::load(root().join("expected.safetensors"), &Device::Cpu)?)
-}
-
-fn load_png(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).with_context(|| path.display().to_string())?.to_rgb8();
-    Ok(RgbImage::new(img.width() as usize, img.height() as usize, img.into_raw())?)
+    common::tensors(FAMILY)
 }
 
 fn options(sampler: SamplerKind) -> CogactOptions {
@@ -108,20 +100,8 @@ fn observation(o: &Obs) -> Result<Observation> {
     Ok(Observation { images: vec![load_png(&root().join(&o.image))?], proprio: None, instruction: o.instruction.clone() })
 }
 
-fn fixed_noise(obs: usize) -> Result<Vec<f32>> {
-    let t = tensors()?.remove(&format!("obs{obs}.noise")).context("noise")?;
-    // The .npy copy (what `predict --noise` reads) is the same [16, 7] float32 array.
-    let npy = Tensor::read_npy(root().join(format!("obs{obs}_noise.npy")))?;
-    ensure!(npy.dims() == [16, 7] && npy.dtype() == DType::F32, "npy noise {:?} {:?}", npy.dims(), npy.dtype());
-    ensure!((&npy - &t)?.abs()?.sum_all()?.to_scalar::<f32>()? == 0.0, "npy noise differs");
-    Ok(t.flatten_all()?.to_vec1::<f32>()?)
-}
-
 fn request(obs: usize, case: &Case) -> Result<PredictOptions> {
-    let (noise, seed) = match &case.noise {
-        NoiseSpec::Fixed(_) => (Some(fixed_noise(obs)?), None),
-        NoiseSpec::Seed { seed } => (None, Some(*seed)),
-    };
+    let (noise, seed) = noise_and_seed(&case.noise, || fixed_noise(FAMILY, obs, [16, 7]))?;
     Ok(PredictOptions {
         uaor: case.uaor.clone(),
         trace: case.uaor.is_some(),

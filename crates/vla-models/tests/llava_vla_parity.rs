@@ -3,12 +3,14 @@
 //! visual tokens, greedy token ids, actions, and per-step Action Entropy and decisions with
 //! UaOR off and on; plus the config refusals a user can hit.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::PathBuf;
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device};
 use serde::Deserialize;
-use vla_models::image::RgbImage;
+use common::{fixture, load_png};
 use vla_models::policies::llava_vla::{composite, pil_resize, BinTokenizer, LlavaOptions, LlavaVla, PilFilter};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 
@@ -51,16 +53,11 @@ struct Step {
 }
 
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/llava-vla")
-}
-
-fn load_png(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).with_context(|| path.display().to_string())?.to_rgb8();
-    Ok(RgbImage::new(img.width() as usize, img.height() as usize, img.into_raw())?)
+    fixture("llava-vla")
 }
 
 fn expected() -> Result<Expected> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(root().join("expected.json"))?)?)
+    common::expected("llava-vla")
 }
 
 fn options(newline_in_memory: bool) -> LlavaOptions {

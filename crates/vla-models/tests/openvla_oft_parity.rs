@@ -3,12 +3,14 @@
 //! (`tools/reference/openvla_oft_fixtures.py`): prompt ids, position sets, actions,
 //! per-layer Action Entropy and decisions; and the load-time errors a user can hit.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
 use candle_core::DType;
 use serde::Deserialize;
-use vla_models::image::RgbImage;
+use common::{fixture, load_png, rel_err};
 use vla_models::policies::openvla_oft::{EntropyPositions, OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 
@@ -42,20 +44,15 @@ struct Case {
 }
 
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/openvla-oft")
+    fixture("openvla-oft")
 }
 
-fn load_png(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).with_context(|| path.display().to_string())?.to_rgb8();
-    Ok(RgbImage::new(img.width() as usize, img.height() as usize, img.into_raw())?)
+fn expected() -> Result<Expected> {
+    common::expected("openvla-oft")
 }
 
 fn options(positions: EntropyPositions) -> OftOptions {
     OftOptions { dtype: DType::F32, entropy_positions: positions, ..OftOptions::default() }
-}
-
-fn expected() -> Result<Expected> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(root().join("expected.json"))?)?)
 }
 
 fn observation(o: &Obs) -> Result<Observation> {
@@ -66,12 +63,6 @@ fn observation(o: &Obs) -> Result<Observation> {
 /// Fixture images are already preprocessed: parity runs without the centre crop.
 fn request(case: &Case) -> PredictOptions {
     PredictOptions { uaor: case.uaor.clone(), trace: case.uaor.is_some(), center_crop: Some(false), ..PredictOptions::default() }
-}
-
-fn rel_err(got: &[Vec<f64>], want: &[Vec<f64>]) -> f64 {
-    let scale = want.iter().flatten().fold(0f64, |m, v| m.max(v.abs()));
-    let diff = got.iter().flatten().zip(want.iter().flatten()).fold(0f64, |m, (a, b)| m.max((a - b).abs()));
-    diff / scale.max(1e-12)
 }
 
 fn check(policy: &OpenVlaOft, batch: &[(Observation, PredictOptions)], cases: &[&Case]) -> Result<()> {

@@ -6,13 +6,15 @@
 //! the solo answers; the LeRobot layout; load and request errors; and a perturbed reference
 //! that must fail the comparison.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use serde::Deserialize;
-use vla_models::image::RgbImage;
+use common::{fixed_noise, fixture, load_png, noise_and_seed, rel_err, NoiseSpec};
 use vla_models::policies::pi0::{Pi0, Pi0Options};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 
@@ -38,13 +40,6 @@ struct Obs {
 }
 
 #[derive(Deserialize, Clone)]
-#[serde(untagged)]
-enum NoiseSpec {
-    Seed { seed: u64 },
-    Fixed(#[allow(dead_code)] String),
-}
-
-#[derive(Deserialize, Clone)]
 struct Case {
     name: String,
     uaor: Option<uaor::Params>,
@@ -55,25 +50,22 @@ struct Case {
     injected: Option<Vec<bool>>,
 }
 
+const FAMILY: &str = "pi0";
+
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/pi0")
+    fixture(FAMILY)
 }
 
 fn expected() -> Result<Expected> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(root().join("expected.json"))?)?)
+    common::expected(FAMILY)
 }
 
 fn tensors() -> Result<HashMap<String, Tensor>> {
-    Ok(candle_core::safetensors::load(root().join("expected.safetensors"), &Device::Cpu)?)
+    common::tensors(FAMILY)
 }
 
 fn load(dir: &Path) -> Result<Pi0> {
     Ok(Pi0::load(dir, Pi0Options { dtype: DType::F32, ..Pi0Options::default() })?)
-}
-
-fn load_png(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).with_context(|| path.display().to_string())?.to_rgb8();
-    Ok(RgbImage::new(img.width() as usize, img.height() as usize, img.into_raw())?)
 }
 
 fn observation(o: &Obs) -> Result<Observation> {
@@ -81,27 +73,9 @@ fn observation(o: &Obs) -> Result<Observation> {
     Ok(Observation { images, proprio: Some(o.state.clone()), instruction: o.instruction.clone() })
 }
 
-fn fixed_noise(obs: usize) -> Result<Vec<f32>> {
-    let t = tensors()?.remove(&format!("obs{obs}.noise")).context("noise")?;
-    // The .npy copy (what `predict --noise` reads) is the same [50, 32] float32 array.
-    let npy = Tensor::read_npy(root().join(format!("obs{obs}_noise.npy")))?;
-    ensure!(npy.dims() == [50, 32] && npy.dtype() == DType::F32, "npy noise {:?} {:?}", npy.dims(), npy.dtype());
-    ensure!((&npy - &t)?.abs()?.sum_all()?.to_scalar::<f32>()? == 0.0, "npy noise differs");
-    Ok(t.flatten_all()?.to_vec1::<f32>()?)
-}
-
 fn request(obs: usize, case: &Case) -> Result<PredictOptions> {
-    let (noise, seed) = match &case.noise {
-        NoiseSpec::Fixed(_) => (Some(fixed_noise(obs)?), None),
-        NoiseSpec::Seed { seed } => (None, Some(*seed)),
-    };
+    let (noise, seed) = noise_and_seed(&case.noise, || fixed_noise(FAMILY, obs, [50, 32]))?;
     Ok(PredictOptions { uaor: case.uaor.clone(), trace: case.uaor.is_some(), noise, seed, steps: Some(case.steps), ..PredictOptions::default() })
-}
-
-/// max |a − b| / max |b|.
-fn rel(got: &[Vec<f64>], want: &[Vec<f64>]) -> f64 {
-    let scale = want.iter().flatten().fold(1e-12f64, |m, v| m.max(v.abs()));
-    got.iter().flatten().zip(want.iter().flatten()).fold(0f64, |m, (a, b)| m.max((a - b).abs())) / scale
 }
 
 #[derive(Default, Debug)]
@@ -116,7 +90,7 @@ fn check(policy: &Pi0, batch: &[(Observation, PredictOptions)], cases: &[&Case])
     let mut e = Errors::default();
     for (pred, case) in preds.iter().zip(cases) {
         ensure!(pred.actions.len() == case.actions.len() && pred.actions.iter().all(|r| r.len() == 7), "{}: shape", case.name);
-        let err = rel(&pred.actions, &case.actions);
+        let err = rel_err(&pred.actions, &case.actions);
         ensure!(err <= TOL, "{}: action rel err {err:e}", case.name);
         e.actions = e.actions.max(err);
         let trace = match &pred.trace {
@@ -214,7 +188,7 @@ fn uaor_that_never_fires_is_bit_identical_to_off_and_partial_triggering_happens(
         let partial = case("entropy_partial")?;
         let inj = partial.injected.as_ref().context("injected")?;
         ensure!(inj.iter().any(|&x| x) && !inj[1..].iter().all(|&x| x), "obs{i}: not a partial trigger: {inj:?}");
-        ensure!(rel(&run(partial)?, &off) > 1e-3, "obs{i}: the injection did not move the actions");
+        ensure!(rel_err(&run(partial)?, &off) > 1e-3, "obs{i}: the injection did not move the actions");
     }
     Ok(())
 }
