@@ -65,6 +65,24 @@ pub(crate) fn default_checkpoint(name: &str) -> PathBuf {
     std::env::temp_dir().join("vla-serve-bench").join(name)
 }
 
+/// Square pictures of the given sides from one seeded LCG stream (the torch scripts draw the
+/// same bytes); timings do not depend on their content.
+pub(crate) fn noise_images(seed: u64, sides: &[usize]) -> anyhow::Result<Vec<vla_models::image::RgbImage>> {
+    let mut state = seed;
+    sides
+        .iter()
+        .map(|&s| {
+            let data = (0..s * s * 3)
+                .map(|_| {
+                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    (state >> 56) as u8
+                })
+                .collect();
+            Ok(vla_models::image::RgbImage::new(s, s, data)?)
+        })
+        .collect()
+}
+
 pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]

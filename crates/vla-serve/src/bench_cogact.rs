@@ -6,24 +6,11 @@
 use std::time::Instant;
 
 use serde_json::json;
-use vla_models::image::RgbImage;
 use vla_models::policies::cogact::{CogAct, CogactOptions};
 use vla_models::policies::{Observation, PolicyTrace, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{default_checkpoint, median, report, BenchArgs};
-
-/// A seeded 224×224 picture: the timing does not depend on its content.
-pub(crate) fn noise_image(seed: u64, side: usize) -> anyhow::Result<RgbImage> {
-    let mut state = seed;
-    let data = (0..side * side * 3)
-        .map(|_| {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 56) as u8
-        })
-        .collect();
-    Ok(RgbImage::new(side, side, data)?)
-}
+use crate::bench::{default_checkpoint, noise_images, median, report, BenchArgs};
 
 fn injected(trace: &Option<uaor::Trace>) -> usize {
     trace.as_ref().map_or(0, |t| t.layers.iter().filter(|l| l.injected).count())
@@ -36,7 +23,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         synth::cogact::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
     }
     let policy = CogAct::load(&dir, CogactOptions { dtype: a.dtype.dtype(), ..CogactOptions::default() })?;
-    let obs = Observation { images: vec![noise_image(7, 224)?], proprio: None, instruction: "pick coke can".into() };
+    let obs = Observation { images: noise_images(7, &[224])?, proprio: None, instruction: "pick coke can".into() };
     let cfg = policy.decoder().config();
     let shape = json!({"layers": cfg.num_hidden_layers, "hidden": cfg.hidden_size, "vocab": cfg.vocab_size, "dit_depth": policy.dit().config().depth});
     let mut base = None;

@@ -10,8 +10,7 @@ use vla_models::policies::llava_vla::{LlavaOptions, LlavaVla};
 use vla_models::policies::{Observation, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{default_checkpoint, median, report, BenchArgs};
-use crate::bench_cogact::noise_image;
+use crate::bench::{default_checkpoint, noise_images, median, report, BenchArgs};
 
 const TOKENS: usize = 35;
 
@@ -23,7 +22,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     }
     let policy = LlavaVla::load(&dir, LlavaOptions { dtype: a.dtype.dtype(), ..LlavaOptions::default() })?;
     let robot_obs = vec![0.1, -0.2, 0.5, 3.0, -0.1, 1.5, 0.07, -1.2, 0.8, 0.3, -2.0, 0.1, 1.7, 0.4, 1.0];
-    let obs = Observation { images: vec![noise_image(7, 200)?, noise_image(8, 84)?], proprio: Some(robot_obs), instruction: "open the drawer".into() };
+    let obs = Observation { images: noise_images(7, &[200, 84])?, proprio: Some(robot_obs), instruction: "open the drawer".into() };
     let cfg = policy.decoder().config();
     let shape = json!({"layers": cfg.num_hidden_layers, "hidden": cfg.hidden_size, "vocab": cfg.vocab_size, "tokens": TOKENS});
     let mut base = None;

@@ -4,26 +4,15 @@
 use std::time::Instant;
 
 use serde_json::json;
-use vla_models::image::RgbImage;
 use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{default_checkpoint, median, report, torch_baseline, BenchArgs};
+use crate::bench::{default_checkpoint, noise_images, median, report, torch_baseline, BenchArgs};
 
 fn observation() -> anyhow::Result<Observation> {
-    let mut state = 7u64;
-    let mut image = || {
-        let data = (0..224 * 224 * 3)
-            .map(|_| {
-                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                (state >> 56) as u8
-            })
-            .collect();
-        RgbImage::new(224, 224, data)
-    };
     Ok(Observation {
-        images: vec![image()?, image()?],
+        images: noise_images(7, &[224, 224])?,
         proprio: Some(vec![0.1, -0.2, 0.05, 0.3, 0.0, -0.1, 0.02, -0.02]),
         instruction: "pick up the black bowl between the plate and the ramekin and place it on the plate".into(),
     })

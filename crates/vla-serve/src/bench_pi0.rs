@@ -6,30 +6,19 @@
 use std::time::Instant;
 
 use serde_json::json;
-use vla_models::image::RgbImage;
 use vla_models::policies::pi0::{Pi0, Pi0Options};
 use vla_models::policies::{Observation, Policy, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{default_checkpoint, median, report, torch_baseline, BenchArgs};
+use crate::bench::{default_checkpoint, noise_images, median, report, torch_baseline, BenchArgs};
 
 const STEPS: usize = 10;
 
 /// LIBERO's shape: base + left wrist (right wrist masked), 8-dim state; the torch script draws
 /// the same pixels from the same generator.
 fn observation() -> anyhow::Result<Observation> {
-    let mut state = 7u64;
-    let mut image = || {
-        let data = (0..224 * 224 * 3)
-            .map(|_| {
-                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                (state >> 56) as u8
-            })
-            .collect();
-        RgbImage::new(224, 224, data)
-    };
     Ok(Observation {
-        images: vec![image()?, image()?],
+        images: noise_images(7, &[224, 224])?,
         proprio: Some(vec![0.1, -0.2, 0.05, 0.3, 0.0, -0.1, 0.02, -0.02]),
         instruction: "put both the alphabet soup and the tomato sauce in the basket".into(),
     })
