@@ -57,6 +57,9 @@ pub struct BenchArgs {
     pub(crate) torch: bool,
     #[arg(long, default_value_t = 2)]
     pub(crate) threads: usize,
+    /// Opt-in approximation: UaOR's lens through an LM-head copy in this dtype (policy benches).
+    #[arg(long, value_enum)]
+    pub(crate) lens_dtype: Option<DtypeArg>,
     #[command(flatten)]
     pub(crate) load: crate::bench_load::LoadArgs,
 }
@@ -81,6 +84,14 @@ pub(crate) fn noise_images(seed: u64, sides: &[usize]) -> anyhow::Result<Vec<vla
             Ok(vla_models::image::RgbImage::new(s, s, data)?)
         })
         .collect()
+}
+
+/// Applies `--lens-dtype` to a loaded policy.
+pub(crate) fn apply_lens_dtype(a: &BenchArgs, policy: &mut dyn vla_models::policies::Policy) -> anyhow::Result<()> {
+    if let Some(d) = a.lens_dtype {
+        policy.decoder_mut().set_lens_dtype(d.dtype())?;
+    }
+    Ok(())
 }
 
 pub(crate) fn median(mut v: Vec<f64>) -> f64 {

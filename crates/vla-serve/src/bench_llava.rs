@@ -10,7 +10,7 @@ use vla_models::policies::llava_vla::{LlavaOptions, LlavaVla};
 use vla_models::policies::{Observation, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{default_checkpoint, noise_images, median, report, BenchArgs};
+use crate::bench::{apply_lens_dtype, default_checkpoint, noise_images, median, report, BenchArgs};
 
 const TOKENS: usize = 35;
 
@@ -20,7 +20,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         tracing::info!(dir = %dir.display(), "synthesizing the bench LLaVA-VLA checkpoint");
         synth::llava_vla::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
     }
-    let policy = LlavaVla::load(&dir, LlavaOptions { dtype: a.dtype.dtype(), ..LlavaOptions::default() })?;
+    let mut policy = LlavaVla::load(&dir, LlavaOptions { dtype: a.dtype.dtype(), ..LlavaOptions::default() })?;
+    apply_lens_dtype(a, &mut policy)?;
     let robot_obs = vec![0.1, -0.2, 0.5, 3.0, -0.1, 1.5, 0.07, -1.2, 0.8, 0.3, -2.0, 0.1, 1.7, 0.4, 1.0];
     let obs = Observation { images: noise_images(7, &[200, 84])?, proprio: Some(robot_obs), instruction: "open the drawer".into() };
     let cfg = policy.decoder().config();

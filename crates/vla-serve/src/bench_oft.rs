@@ -8,7 +8,7 @@ use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{default_checkpoint, noise_images, median, report, torch_baseline, BenchArgs};
+use crate::bench::{apply_lens_dtype, default_checkpoint, noise_images, median, report, torch_baseline, BenchArgs};
 
 fn observation() -> anyhow::Result<Observation> {
     Ok(Observation {
@@ -34,7 +34,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_oft_torch.py", &dir, a, &[])? } else { Vec::new() };
     let obs = observation()?;
     let t0 = Instant::now();
-    let policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), ..OftOptions::default() })?;
+    let mut policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), ..OftOptions::default() })?;
+    apply_lens_dtype(a, &mut policy)?;
     let load_s = t0.elapsed().as_secs_f64();
     policy.predict(&[(obs.clone(), PredictOptions::default())])?;
     let cold = t0.elapsed().as_secs_f64();

@@ -149,6 +149,9 @@ pub struct ModelConfig {
     pub statistics: Option<String>,
     /// CogACT: `DiT-S` / `DiT-B` / `DiT-L`, overriding the checkpoint's `action_model_type`.
     pub action_model_type: Option<String>,
+    /// Opt-in approximation: UaOR's logit lens through an LM-head copy in this dtype (`bf16`
+    /// halves the bytes the lens reads; see BENCHMARKS.md for the entropy deviation).
+    pub lens_dtype: Option<DtypeName>,
     /// Per-session adaptive action ensemble (CogACT on SIMPLER); absent = off.
     pub ensemble: Option<EnsembleConfig>,
 }
@@ -220,6 +223,7 @@ impl Config {
                 statistics: None,
                 ensemble: None,
                 action_model_type: None,
+                lens_dtype: None,
             }],
         }
     }

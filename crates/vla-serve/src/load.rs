@@ -26,6 +26,8 @@ pub struct LoadChoices {
     pub tokenizer: Option<PathBuf>,
     /// CogACT: `DiT-S` / `DiT-B` / `DiT-L`, overriding `config.json`.
     pub action_model_type: Option<String>,
+    /// Opt-in approximation: UaOR's logit lens through an LM-head copy in this dtype.
+    pub lens_dtype: Option<DType>,
     pub device: candle_core::Device,
 }
 
@@ -52,6 +54,15 @@ fn model_type(dir: &Path) -> anyhow::Result<String> {
 }
 
 pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn Policy>> {
+    let mut policy = load_family(spec, choices)?;
+    if let Some(dtype) = choices.lens_dtype {
+        policy.decoder_mut().set_lens_dtype(dtype)?;
+        tracing::info!(?dtype, "UaOR's logit lens reads a lower-precision copy of the LM head (approximate)");
+    }
+    Ok(policy)
+}
+
+fn load_family(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn Policy>> {
     let dir = vla_models::checkpoint::resolve(spec)?;
     match model_type(&dir)?.as_str() {
         "openvla" => {

@@ -31,6 +31,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         statistics: cfg.statistics.as_deref().map(|s| side_file(cfg, "statistics", s)).transpose()?,
         tokenizer: cfg.tokenizer.as_deref().map(|s| side_file(cfg, "tokenizer", s)).transpose()?,
         action_model_type: cfg.action_model_type.clone(),
+        lens_dtype: cfg.lens_dtype.map(|d| d.dtype()),
         device,
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;

@@ -53,6 +53,10 @@ pub struct PredictArgs {
     /// else inferred from the tensors).
     #[arg(long)]
     pub(crate) action_model_type: Option<String>,
+    /// Opt-in approximation: run UaOR's logit lens through an LM-head copy in this dtype
+    /// (bf16 halves the bytes the lens reads; the chosen tokens and actions keep the full head).
+    #[arg(long, value_enum)]
+    pub(crate) lens_dtype: Option<DtypeArg>,
     /// Diffusion / flow heads: the initial noise, a float32 `.npy` of the model's noise shape
     /// (CogACT `[16, 7]`, π0 `[50, 32]`).
     #[arg(long)]
@@ -126,6 +130,7 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         statistics: a.statistics.clone(),
         tokenizer: a.tokenizer.clone(),
         action_model_type: a.action_model_type.clone(),
+        lens_dtype: a.lens_dtype.map(|d| d.dtype()),
         device: candle_core::Device::Cpu,
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;

@@ -99,6 +99,7 @@ fn policy(a: &TraceArgs, num_images: usize) -> anyhow::Result<(Box<dyn Policy>, 
         statistics: None,
         tokenizer: None,
         action_model_type: None,
+        lens_dtype: None,
         device: candle_core::Device::Cpu,
     };
     let policy = load_policy(spec, &choices)?;

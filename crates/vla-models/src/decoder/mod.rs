@@ -110,6 +110,9 @@ pub struct Decoder {
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
     lm_head: Option<Linear>,
+    /// An opt-in lower-precision copy of the LM head for the logit lens only (the lens is
+    /// bound by reading the head once per layer); `None` = the head itself.
+    lens_head: Option<Linear>,
     rotary: Rotary,
     dtype: DType,
     device: Device,
@@ -141,6 +144,7 @@ impl Decoder {
             layers,
             norm,
             lm_head,
+            lens_head: None,
             rotary: Rotary::new(cfg.head_dim(), cfg.rope_theta()),
             dtype: vb.dtype(),
             device: vb.device().clone(),
@@ -195,6 +199,23 @@ impl Decoder {
     }
 
     /// Logits of already-normed hidden states.
+    /// Runs UaOR's logit lens through a copy of the LM head in `dtype` (e.g. BF16 to halve
+    /// the bytes it reads per layer): an approximation, opt-in; the model's own dtype turns it
+    /// off. The logits that pick tokens keep the full head.
+    pub fn set_lens_dtype(&mut self, dtype: DType) -> Result<()> {
+        let head = self.lm_head.as_ref().ok_or_else(|| Error::Config("this decoder has no lm_head for a lens copy".into()))?;
+        self.lens_head = if dtype == self.dtype { None } else { Some(Linear::new(head.weight().to_dtype(dtype)?, None)) };
+        Ok(())
+    }
+
+    /// The lens' logits (f32 when the copy is in use).
+    fn lens_logits(&self, normed: &Tensor) -> Result<Tensor> {
+        match &self.lens_head {
+            Some(h) => Ok(h.forward(&normed.to_dtype(h.weight().dtype())?)?.to_dtype(DType::F32)?),
+            None => self.logits(normed),
+        }
+    }
+
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         let head = self.lm_head.as_ref().ok_or_else(|| Error::Config("this decoder has no lm_head".into()))?;
         Ok(head.forward(hidden)?)
@@ -335,7 +356,7 @@ impl Decoder {
         if picked.is_empty() {
             return Ok(spans.iter().map(|_| None).collect());
         }
-        let logits = self.logits(&self.norm.forward(&Tensor::cat(&picked, 0)?)?)?;
+        let logits = self.lens_logits(&self.norm.forward(&Tensor::cat(&picked, 0)?)?)?;
         spans
             .iter()
             .enumerate()

@@ -540,6 +540,10 @@ impl NoiseStream {
 }
 
 impl Policy for CogAct {
+    fn decoder_mut(&mut self) -> &mut Decoder {
+        &mut self.decoder
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }

@@ -539,6 +539,10 @@ fn argmax(v: &[f32]) -> Result<u32> {
 }
 
 impl Policy for LlavaVla {
+    fn decoder_mut(&mut self) -> &mut Decoder {
+        &mut self.decoder
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }

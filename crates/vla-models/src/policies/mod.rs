@@ -100,4 +100,7 @@ pub struct Prediction {
 pub trait Policy: Send {
     fn info(&self) -> &PolicyInfo;
     fn predict(&self, batch: &[(Observation, PredictOptions)]) -> Result<Vec<Prediction>>;
+    /// The language backbone UaOR runs in (for opt-in settings such as
+    /// [`crate::decoder::Decoder::set_lens_dtype`]).
+    fn decoder_mut(&mut self) -> &mut crate::decoder::Decoder;
 }

@@ -395,6 +395,10 @@ impl OpenVlaOft {
 }
 
 impl Policy for OpenVlaOft {
+    fn decoder_mut(&mut self) -> &mut Decoder {
+        &mut self.decoder
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }

@@ -566,6 +566,10 @@ impl Pi0 {
 }
 
 impl Policy for Pi0 {
+    fn decoder_mut(&mut self) -> &mut Decoder {
+        &mut self.lm
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }
