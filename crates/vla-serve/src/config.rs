@@ -150,7 +150,8 @@ pub struct ModelConfig {
     /// CogACT: `DiT-S` / `DiT-B` / `DiT-L`, overriding the checkpoint's `action_model_type`.
     pub action_model_type: Option<String>,
     /// Opt-in approximation: UaOR's logit lens through an LM-head copy in this dtype (`bf16`
-    /// halves the bytes the lens reads; see BENCHMARKS.md for the entropy deviation).
+    /// halves the bytes the lens reads; for GPUs: candle's CPU bf16 GEMV is slower than f32,
+    /// see BENCHMARKS.md for both that and the entropy deviation).
     pub lens_dtype: Option<DtypeName>,
     /// Per-session adaptive action ensemble (CogACT on SIMPLER); absent = off.
     pub ensemble: Option<EnsembleConfig>,
