@@ -80,7 +80,8 @@ async fn act_failures_are_4xx_json_never_200_error() {
         cases.push(("wrist_image", o));
         let mut o = observation();
         o["state"] = numpy_f8(&[0.0; 3]);
-        cases.push(("proprio", o));
+        // Named as the payload names it, not as the shared decoder does (`proprio`).
+        cases.push(("state", o));
         let mut o = observation();
         o["instruction"] = json!(42);
         cases.push(("instruction", o));

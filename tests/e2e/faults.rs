@@ -12,23 +12,6 @@ use common::*;
 use serde_json::{json, Value};
 use tokio_stream::StreamExt;
 
-async fn metrics(s: &Server) -> String {
-    reqwest::get(format!("{}/metrics", s.rest)).await.unwrap().text().await.unwrap()
-}
-
-/// Polls `/metrics` until `line` shows (the engine thread records after it answers).
-async fn wait_metric(s: &Server, line: &str) -> String {
-    let mut text = String::new();
-    for _ in 0..100 {
-        text = metrics(s).await;
-        if text.contains(line) {
-            return text;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("metric `{line}` never appeared in:\n{text}");
-}
-
 #[tokio::test]
 async fn a_session_whose_client_hangs_up_mid_frame_is_not_computed() {
     bounded(async {
@@ -43,7 +26,7 @@ async fn a_session_whose_client_hangs_up_mid_frame_is_not_computed() {
         drop(out);
         drop(tx);
         drop(g);
-        let text = wait_metric(&s, "vla_dropped_total{model=\"demo\",reason=\"cancelled\"} 1").await;
+        let text = wait_for_metric(&s, "vla_dropped_total{model=\"demo\",reason=\"cancelled\"} 1").await;
         assert!(!text.contains("vla_batch_size_count"), "the abandoned frame was computed:\n{text}");
         // The engine serves the next caller.
         let (status, _) = post(&reqwest::Client::new(), &format!("{}/v1/predict", s.rest), &predict_body()).await;
@@ -64,7 +47,7 @@ async fn the_default_deadline_skips_a_session_frame_before_compute() {
         let e = out.next().await.unwrap().unwrap_err();
         assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e:?}");
         assert!(started.elapsed() < Duration::from_millis(900), "answered after {:?}", started.elapsed());
-        let text = wait_metric(&s, "vla_dropped_total{model=\"demo\",reason=\"deadline\"} 1").await;
+        let text = wait_for_metric(&s, "vla_dropped_total{model=\"demo\",reason=\"deadline\"} 1").await;
         assert!(!text.contains("vla_batch_size_count"), "nothing was computed:\n{text}");
     })
     .await

@@ -230,6 +230,19 @@ pub fn repo_root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
 }
 
+/// Polls `/metrics` (bounded) until `line` shows; the engine thread records after it answers.
+pub async fn wait_for_metric(s: &Server, line: &str) -> String {
+    let mut text = String::new();
+    for _ in 0..100 {
+        text = reqwest::get(format!("{}/metrics", s.rest)).await.unwrap().text().await.unwrap();
+        if text.contains(line) {
+            return text;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("metric `{line}` never appeared in:\n{text}");
+}
+
 pub fn have(cmd: &str, args: &[&str]) -> bool {
     Command::new(cmd).args(args).stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success())
 }
