@@ -59,6 +59,25 @@ fn grpc_obs(obs: &Value, timestep: u64) -> pb::Observation {
     pb::Observation { instruction: obs["instruction"].as_str().unwrap().into(), images: vec![image], uaor: Some(off), timestep, ..Default::default() }
 }
 
+/// The served fixture, its reference and obs 0's noise.
+struct Served {
+    server: Server,
+    exp: Value,
+    noise: Vec<f32>,
+    http: reqwest::Client,
+    url: String,
+    _scratch: tempfile::TempDir,
+}
+
+impl Served {
+    async fn start() -> Self {
+        let scratch = tempfile::tempdir().unwrap();
+        let server = server(scratch.path()).ready().await;
+        let url = format!("{}/v1/predict", server.rest);
+        Self { server, exp: fixture_expected("cogact"), noise: noise("obs0_noise.npy"), http: reqwest::Client::new(), url, _scratch: scratch }
+    }
+}
+
 fn rows(c: &pb::ActionChunk) -> Value {
     json!(c.actions.chunks(c.shape[1] as usize).collect::<Vec<_>>())
 }
@@ -66,13 +85,9 @@ fn rows(c: &pb::ActionChunk) -> Value {
 #[tokio::test]
 async fn cogact_serves_the_reference_chunks_with_per_request_sampling() {
     bounded(async {
-        let scratch = tempfile::tempdir().unwrap();
-        let s = server(scratch.path()).ready().await;
-        let exp = fixture_expected("cogact");
-        let obs0 = &exp["observations"][0];
-        let n0 = noise("obs0_noise.npy");
-        let http = reqwest::Client::new();
-        let url = format!("{}/v1/predict", s.rest);
+        let f = Served::start().await;
+        let (s, http, url, n0) = (&f.server, &f.http, &f.url, &f.noise);
+        let obs0 = &f.exp["observations"][0];
 
         // REST, UaOR off, the reference's initial noise.
         let (st, r) = post(&http, &url, &rest_body(obs0, &n0, json!({"uaor": {"enabled": false}}))).await;
@@ -114,13 +129,9 @@ async fn cogact_serves_the_reference_chunks_with_per_request_sampling() {
 #[tokio::test]
 async fn bad_sampling_knobs_are_refused_by_field_and_the_model_keeps_serving() {
     bounded(async {
-        let scratch = tempfile::tempdir().unwrap();
-        let s = server(scratch.path()).ready().await;
-        let exp = fixture_expected("cogact");
-        let obs0 = &exp["observations"][0];
-        let n0 = noise("obs0_noise.npy");
-        let http = reqwest::Client::new();
-        let url = format!("{}/v1/predict", s.rest);
+        let f = Served::start().await;
+        let (http, url, n0) = (&f.http, &f.url, &f.noise);
+        let obs0 = &f.exp["observations"][0];
         let off = json!({"uaor": {"enabled": false}});
         let cases = [
             (rest_body(obs0, &n0[..100], off.clone()), "noise"),
