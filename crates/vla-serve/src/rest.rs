@@ -61,7 +61,12 @@ pub async fn read_body(app: &App, headers: &HeaderMap, body: Body) -> ServeResul
     let limit = app.limits.max_request_bytes;
     let too_large = || ServeError::new(Code::PayloadTooLarge, format!("request body exceeds {limit} bytes"));
     let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok());
-    if declared.is_some_and(|n| n > limit) {
+    if let Some(n) = declared.filter(|n| *n > limit) {
+        // Read what the client is still sending (up to 4× the limit) so it reads the 413
+        // rather than a reset; a larger claim is refused outright.
+        if n <= limit.saturating_mul(4) {
+            crate::limits::discard_body(body, n).await;
+        }
         return Err(too_large());
     }
     axum::body::to_bytes(body, limit).await.map_err(|_| too_large())
