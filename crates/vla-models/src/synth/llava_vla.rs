@@ -8,7 +8,7 @@ use std::path::Path;
 use candle_core::DType;
 use serde_json::{json, Value};
 
-use super::{create_dir, write_json, Size, TensorSet};
+use super::{create_dir, write_json, LayerShape, Size, TensorSet};
 use crate::{Error, Result};
 
 /// Qwen2's pre-tokenizer split.
@@ -103,17 +103,9 @@ fn language(ts: &mut TensorSet, s: &Sizes, rows: usize) -> Result<()> {
     let hd = d / heads;
     // Small tied embeddings keep the logit spread, hence the Action Entropy, mid-range.
     ts.normal("model.embed_tokens.weight", &[rows, d], 0.0, 0.25)?;
+    let shape = LayerShape { width: d, q_width: heads * hd, kv_width: kv * hd, mlp: inter, qkv_bias: true, norm_mean: 1.0 };
     for l in 0..layers {
-        let b = format!("model.layers.{l}.");
-        ts.norm(&format!("{b}input_layernorm"), d, 1.0, false)?;
-        ts.linear(&format!("{b}self_attn.q_proj"), d, heads * hd, true)?;
-        ts.linear(&format!("{b}self_attn.k_proj"), d, kv * hd, true)?;
-        ts.linear(&format!("{b}self_attn.v_proj"), d, kv * hd, true)?;
-        ts.linear(&format!("{b}self_attn.o_proj"), heads * hd, d, false)?;
-        ts.norm(&format!("{b}post_attention_layernorm"), d, 1.0, false)?;
-        ts.linear(&format!("{b}mlp.gate_proj"), d, inter, false)?;
-        ts.linear(&format!("{b}mlp.up_proj"), d, inter, false)?;
-        ts.linear(&format!("{b}mlp.down_proj"), inter, d, false)?;
+        ts.decoder_layer(&format!("model.layers.{l}."), &shape)?;
     }
     ts.norm("model.norm", d, 1.0, false)?;
     ts.linear("model.mm_projector.0", s.vit[0], d, true)?;

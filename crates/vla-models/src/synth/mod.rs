@@ -97,6 +97,21 @@ impl TensorSet {
     }
 
     /// A LayerNorm (`bias`) or RMSNorm weight near its identity.
+    /// One HF decoder layer under `prefix` (`…layers.N.`): input norm, q/k/v/o attention,
+    /// post-attention norm, gated MLP — the Llama/Qwen2/Gemma layout the generic decoder reads.
+    pub fn decoder_layer(&mut self, prefix: &str, s: &LayerShape) -> Result<()> {
+        let (d, q, kv) = (s.width, s.q_width, s.kv_width);
+        self.norm(&format!("{prefix}input_layernorm"), d, s.norm_mean, false)?;
+        self.linear(&format!("{prefix}self_attn.q_proj"), d, q, s.qkv_bias)?;
+        self.linear(&format!("{prefix}self_attn.k_proj"), d, kv, s.qkv_bias)?;
+        self.linear(&format!("{prefix}self_attn.v_proj"), d, kv, s.qkv_bias)?;
+        self.linear(&format!("{prefix}self_attn.o_proj"), q, d, false)?;
+        self.norm(&format!("{prefix}post_attention_layernorm"), d, s.norm_mean, false)?;
+        self.linear(&format!("{prefix}mlp.gate_proj"), d, s.mlp, false)?;
+        self.linear(&format!("{prefix}mlp.up_proj"), d, s.mlp, false)?;
+        self.linear(&format!("{prefix}mlp.down_proj"), s.mlp, d, false)
+    }
+
     pub fn norm(&mut self, name: &str, size: usize, mean: f32, bias: bool) -> Result<()> {
         self.normal(format!("{name}.weight"), &[size], mean, 0.1)?;
         if bias {
@@ -179,4 +194,17 @@ pub fn write_llama_tokenizer(dir: &Path) -> Result<usize> {
 
 pub fn create_dir(dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))
+}
+
+/// Sizes of a synthesized decoder layer.
+pub struct LayerShape {
+    pub width: usize,
+    /// `heads × head_dim`.
+    pub q_width: usize,
+    /// `kv_heads × head_dim`.
+    pub kv_width: usize,
+    pub mlp: usize,
+    pub qkv_bias: bool,
+    /// Norm weights are drawn around this (1 for `w · x`, 0 for Gemma's `(1 + w) · x`).
+    pub norm_mean: f32,
 }

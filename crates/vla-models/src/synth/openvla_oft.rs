@@ -8,7 +8,7 @@ use std::path::Path;
 use candle_core::{DType, Tensor};
 use serde_json::{json, Value};
 
-use super::{create_dir, write_json, write_llama_tokenizer, write_sharded, Size, TensorSet};
+use super::{create_dir, write_json, write_llama_tokenizer, write_sharded, LayerShape, Size, TensorSet};
 use crate::Result;
 
 pub(crate) struct VitSize {
@@ -114,16 +114,9 @@ pub(crate) fn llama(ts: &mut TensorSet, root: &str, s: &LlamaSize, vocab: usize)
     let d = s.d;
     let p = format!("{root}model.");
     ts.normal(format!("{p}embed_tokens.weight"), &[vocab, d], 0.0, 1.0)?;
+    let shape = LayerShape { width: d, q_width: d, kv_width: d, mlp: s.inter, qkv_bias: false, norm_mean: 1.0 };
     for i in 0..s.layers {
-        let b = format!("{p}layers.{i}.");
-        ts.norm(&format!("{b}input_layernorm"), d, 1.0, false)?;
-        for n in ["q_proj", "k_proj", "v_proj", "o_proj"] {
-            ts.linear(&format!("{b}self_attn.{n}"), d, d, false)?;
-        }
-        ts.norm(&format!("{b}post_attention_layernorm"), d, 1.0, false)?;
-        ts.linear(&format!("{b}mlp.gate_proj"), d, s.inter, false)?;
-        ts.linear(&format!("{b}mlp.up_proj"), d, s.inter, false)?;
-        ts.linear(&format!("{b}mlp.down_proj"), s.inter, d, false)?;
+        ts.decoder_layer(&format!("{p}layers.{i}."), &shape)?;
     }
     ts.norm(&format!("{p}norm"), d, 1.0, false)?;
     // A wide LM head spreads the per-layer Action Entropy instead of pinning it near 1.

@@ -9,7 +9,7 @@ use std::path::Path;
 use candle_core::DType;
 use serde_json::{json, Value};
 
-use super::{create_dir, write_json, Size, TensorSet};
+use super::{create_dir, write_json, LayerShape, Size, TensorSet};
 use crate::Result;
 
 const ROOT: &str = "paligemma_with_expert.";
@@ -68,17 +68,9 @@ fn vision(ts: &mut TensorSet, s: &Sizes) -> Result<()> {
 /// Gemma layers: norms stored as `w` near 0 (applied as `1 + w`).
 fn tower(ts: &mut TensorSet, prefix: &str, t: &Tower) -> Result<()> {
     let [w, depth, mlp, heads, kv, hd] = *t;
+    let shape = LayerShape { width: w, q_width: heads * hd, kv_width: kv * hd, mlp, qkv_bias: false, norm_mean: 0.0 };
     for l in 0..depth {
-        let b = format!("{prefix}layers.{l}.");
-        ts.norm(&format!("{b}input_layernorm"), w, 0.0, false)?;
-        ts.linear(&format!("{b}self_attn.q_proj"), w, heads * hd, false)?;
-        ts.linear(&format!("{b}self_attn.k_proj"), w, kv * hd, false)?;
-        ts.linear(&format!("{b}self_attn.v_proj"), w, kv * hd, false)?;
-        ts.linear(&format!("{b}self_attn.o_proj"), heads * hd, w, false)?;
-        ts.norm(&format!("{b}post_attention_layernorm"), w, 0.0, false)?;
-        ts.linear(&format!("{b}mlp.gate_proj"), w, mlp, false)?;
-        ts.linear(&format!("{b}mlp.up_proj"), w, mlp, false)?;
-        ts.linear(&format!("{b}mlp.down_proj"), mlp, w, false)?;
+        ts.decoder_layer(&format!("{prefix}layers.{l}."), &shape)?;
     }
     ts.norm(&format!("{prefix}norm"), w, 0.0, false)
 }
