@@ -16,13 +16,40 @@ pub fn normalized_topk_entropy(logits: &[f32], k: usize) -> f32 {
     if k <= 1 {
         return 0.0;
     }
-    let mut top: Vec<f32> =
-        logits.iter().map(|&v| if v.is_nan() { f32::NEG_INFINITY } else { v }).collect();
+    entropy_of(&top_k(logits, k)) / (k as f64).ln() as f32
+}
+
+/// The `k` largest logits (NaN as `-inf`), in no order. Exact: a threshold taken from a strided
+/// sample keeps a small candidate set that provably holds the top `k` whenever at least `k`
+/// values pass it; otherwise it falls back to a selection over the whole row. A 32k-vocab row
+/// then costs one compare pass instead of a selection over a copy of the row.
+fn top_k(logits: &[f32], k: usize) -> Vec<f32> {
+    const STRIDE: usize = 16;
+    let clean = |v: f32| if v.is_nan() { f32::NEG_INFINITY } else { v };
+    // A sample of n/16 values whose (k/16 · 2)-th largest sits, for any row, near the
+    // k/8-th… k-th largest of the row; a miss only costs the fallback.
+    let mut sample: Vec<f32> = logits.iter().step_by(STRIDE).map(|&v| clean(v)).collect();
+    let want = (2 * k / STRIDE).max(1);
+    if logits.len() >= 4 * k && sample.len() > want {
+        sample.select_nth_unstable_by(want - 1, |a, b| b.total_cmp(a));
+        let threshold = sample[want - 1];
+        if threshold > f32::NEG_INFINITY {
+            let mut cand: Vec<f32> = logits.iter().copied().filter(|&v| v >= threshold).collect();
+            if cand.len() >= k {
+                if cand.len() > k {
+                    cand.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+                    cand.truncate(k);
+                }
+                return cand;
+            }
+        }
+    }
+    let mut top: Vec<f32> = logits.iter().map(|&v| clean(v)).collect();
     if k < top.len() {
         top.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
         top.truncate(k);
     }
-    entropy_of(&top) / (k as f64).ln() as f32
+    top
 }
 
 /// Unnormalized entropy (nats) of `softmax(values)`, computed in f64.
@@ -49,12 +76,13 @@ fn entropy_of(values: &[f32]) -> f32 {
 
 /// Mean Action Entropy of one sample from its action-position logits `[N_a, V]`.
 pub fn action_entropy(logits: &Tensor, top_k: usize) -> Result<f32> {
-    let rows = logits.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-    if rows.is_empty() {
+    let (n, v) = logits.dims2()?;
+    if n == 0 || v == 0 {
         return Ok(0.0);
     }
-    let sum: f32 = rows.iter().map(|r| normalized_topk_entropy(r, top_k)).sum();
-    Ok((sum / rows.len() as f32).clamp(0.0, 1.0))
+    let flat = logits.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let sum: f32 = flat.chunks(v).map(|r| normalized_topk_entropy(r, top_k)).sum();
+    Ok((sum / n as f32).clamp(0.0, 1.0))
 }
 
 #[cfg(test)]
@@ -101,6 +129,41 @@ mod tests {
         // K = 2 keeps the two largest (equal) → 1, whatever the tail holds.
         assert!((normalized_topk_entropy(&[5.0, 0.0, 5.0, 1.0], 2) - 1.0).abs() < 1e-6);
         assert_eq!(normalized_topk_entropy(&[1.0, 2.0], 1), 0.0);
+    }
+
+    /// The prefiltered selection against a plain full sort, on rows that hit both paths:
+    /// spread values, heavy ties at the threshold, a few huge values, NaN and ±inf.
+    #[test]
+    fn top_k_equals_a_full_sort() {
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for case in 0..40 {
+            let n = [300, 1000, 4099, 32064][case % 4];
+            let mut row: Vec<f32> = (0..n).map(|_| next() * 20.0 - 10.0).collect();
+            match case % 5 {
+                1 => row.iter_mut().for_each(|v| *v = (*v).round()), // ties everywhere
+                2 => row.iter_mut().take(300).for_each(|v| *v += 1e3), // top block at the start
+                3 => {
+                    row[0] = f32::NAN;
+                    row[n / 2] = f32::INFINITY;
+                    row[n - 1] = f32::NEG_INFINITY;
+                }
+                4 => row.iter_mut().skip(n / 3).for_each(|v| *v = f32::NEG_INFINITY),
+                _ => {}
+            }
+            for k in [2, 16, 256, n] {
+                let k = k.min(n);
+                let mut got = top_k(&row, k);
+                let mut want: Vec<f32> = row.iter().map(|&v| if v.is_nan() { f32::NEG_INFINITY } else { v }).collect();
+                want.sort_by(|a, b| b.total_cmp(a));
+                want.truncate(k);
+                got.sort_by(|a, b| b.total_cmp(a));
+                assert_eq!(got, want, "case {case}, n {n}, k {k}");
+            }
+        }
     }
 
     #[test]

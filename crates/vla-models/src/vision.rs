@@ -290,9 +290,7 @@ impl Attention {
             qkv.get(2)?.contiguous()?,
         );
         let scale = (self.head_dim as f64).powf(-0.5);
-        let scores = (q.matmul(&k.t()?)? * scale)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
-        let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+        let out = crate::nn::attention(&q, &k, &v, scale, None, false)?.transpose(1, 2)?.reshape((b, n, d))?;
         Ok(self.proj.forward(&out.to_dtype(xs.dtype())?)?)
     }
 }

@@ -207,7 +207,11 @@ fn a_batch_answers_as_the_solo_runs_bit_for_bit() -> Result<()> {
         let together = policy.predict(&batch)?;
         let solo_a = policy.predict(&batch[..1])?.remove(0);
         let solo_b = policy.predict(&batch[1..])?.remove(0);
-        ensure!(together[0] == solo_a && together[1] == solo_b, "{} + {}: the batch changed an answer", ca.name, cb.name);
+        // A system BLAS picks kernels by row count, so with one the batch equals the solo runs
+        // only to rounding (the engine then runs requests alone); `check` above still holds.
+        if !vla_models::nn::blas::active() {
+            ensure!(together[0] == solo_a && together[1] == solo_b, "{} + {}: the batch changed an answer", ca.name, cb.name);
+        }
     }
     Ok(())
 }

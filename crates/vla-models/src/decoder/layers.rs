@@ -118,27 +118,11 @@ impl Attention {
         let (b, s, _) = x.dims3()?;
         let q = self.split_heads(&self.q_proj.forward(x)?, self.heads)?;
         let q = candle_nn::rotary_emb::rope(&q, &rope.0, &rope.1)?;
-        let groups = self.heads / self.kv_heads;
-        let k = repeat_kv(&kv.0, groups)?;
-        let v = repeat_kv(&kv.1, groups)?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;
-        let scores = match mask {
-            Some(m) => scores.broadcast_add(m)?,
-            None => scores,
-        };
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
-        let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, s, self.heads * self.head_dim))?;
+        let out = crate::nn::attention(&q, &kv.0, &kv.1, scale, mask, true)?;
+        let out = out.transpose(1, 2)?.reshape((b, s, self.heads * self.head_dim))?;
         Ok(self.o_proj.forward(&out)?)
     }
-}
-
-fn repeat_kv(x: &Tensor, groups: usize) -> Result<Tensor> {
-    if groups == 1 {
-        return Ok(x.clone());
-    }
-    let (b, kv, t, hd) = x.dims4()?;
-    Ok(x.unsqueeze(2)?.expand((b, kv, groups, t, hd))?.reshape((b, kv * groups, t, hd))?)
 }
 
 /// Gated MLP: `down(act(gate(x)) * up(x))`.

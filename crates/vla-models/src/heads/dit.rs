@@ -178,8 +178,7 @@ impl Block {
         // timm: qkv.reshape(N, S, 3, heads, head_dim).permute(2, 0, 3, 1, 4)
         let qkv = self.qkv.forward(x)?.reshape((n, s, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-        let scores = (q.matmul(&k.t()?)? * (hd as f64).powf(-0.5))?;
-        let out = candle_nn::ops::softmax_last_dim(&scores)?.matmul(&v)?;
+        let out = crate::nn::attention(&q, &k, &v, (hd as f64).powf(-0.5), None, false)?;
         Ok(self.proj.forward(&out.transpose(1, 2)?.reshape((n, s, d))?)?)
     }
 

@@ -48,6 +48,11 @@ impl Blas {
     fn load(path: &str) -> Result<Self, libloading::Error> {
         // SAFETY: loading a BLAS runs its initialisers, which have no preconditions; the
         // symbol types are the CBLAS / MKL service ABI.
+        // libgomp reads its wait policy when MKL's threading layer loads it: between calls its
+        // threads should sleep, not spin against candle's own worker threads on the same cores.
+        if std::env::var_os("OMP_WAIT_POLICY").is_none() {
+            std::env::set_var("OMP_WAIT_POLICY", "PASSIVE");
+        }
         unsafe {
             let lib = libloading::Library::new(path)?;
             if let Ok(layer) = lib.get::<unsafe extern "C" fn(i32) -> i32>(b"MKL_Set_Threading_Layer\0") {
@@ -69,6 +74,26 @@ impl Blas {
             *last = w.dim(0)?;
         }
         y.reshape(out)
+    }
+}
+
+impl Blas {
+    /// Row-major `c = alpha · op(a) · op(b) + beta · c` for `op(a)` `[m, k]`, `op(b)` `[k, n]`
+    /// (`trans_*`: the slice holds the transpose), all densely packed.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sgemm(&self, trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, alpha: f32, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) -> candle_core::Result<()> {
+        if a.len() < m * k || b.len() < k * n || c.len() < m * n {
+            return Err(candle_core::Error::Msg(format!("sgemm: slices shorter than [{m}, {k}] x [{k}, {n}]")));
+        }
+        let (lda, ldb) = (if trans_a { m } else { k }, if trans_b { k } else { n });
+        let t = |yes: bool| if yes { TRANS } else { NO_TRANS };
+        let i = |v: usize| i32::try_from(v).unwrap_or(i32::MAX);
+        // SAFETY: the slices hold at least the values their shapes and leading dimensions
+        // address (asserted above; the dims fit i32 for any tensor candle can allocate here).
+        unsafe {
+            (self.sgemm)(ROW_MAJOR, t(trans_a), t(trans_b), i(m), i(n), i(k), alpha, a.as_ptr(), i(lda), b.as_ptr(), i(ldb), beta, c.as_mut_ptr(), i(n))
+        };
+        Ok(())
     }
 }
 

@@ -1,7 +1,10 @@
 //! Layer constructors whose load errors name the tensor with its expected and found shape
 //! (candle's own say only `cannot find tensor <name>`).
 
+pub mod attention;
 pub mod blas;
+
+pub use attention::{attention, repeat_kv};
 
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};

@@ -3,7 +3,7 @@
 //! tower stores it. Loads only the stored encoder layers and returns the last one's output
 //! without `post_layernorm` (LLaVA deletes the last layer and reads `hidden_states[-1]`).
 
-use candle_core::{DType, Module, Tensor};
+use candle_core::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, VarBuilder};
 use crate::nn::Linear;
 use serde::Deserialize;
@@ -105,9 +105,7 @@ impl Attention {
         let (q, k, v) = (self.split(&self.q.forward(x)?)?, self.split(&self.k.forward(x)?)?, self.split(&self.v.forward(x)?)?);
         let scale = ((d / self.heads) as f64).powf(-0.5);
         // Softmax in f32, as HF's eager attention does.
-        let scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
-        let o = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+        let o = crate::nn::attention(&q, &k, &v, scale, None, true)?.transpose(1, 2)?.reshape((b, n, d))?;
         Ok(self.out.forward(&o)?)
     }
 }
