@@ -22,6 +22,8 @@ pub enum Target {
     Decoder,
     /// The full OpenVLA-OFT policy forward.
     Oft,
+    /// f32/bf16 GEMM throughput: candle, the system BLAS, PyTorch; the cores' usable peak.
+    Gemm,
     /// CogACT: VLM pass and DiT sampling.
     Cogact,
     /// LLaVA-VLA: prefill and per-token decode.
@@ -173,6 +175,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     match a.target {
         Target::Decoder => bench_decoder(a),
         Target::Oft => crate::bench_oft::run(&a),
+        Target::Gemm => crate::bench_gemm::run(&a),
         Target::Pi0 => crate::bench_pi0::run(&a),
         Target::Cogact => crate::bench_cogact::run(&a),
         Target::LlavaVla => crate::bench_llava::run(&a),
@@ -195,6 +198,19 @@ pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: u
     println!("{rec}");
 }
 
+/// Adds the achieved matmul rate to a report's extra fields: GFLOP per forward (counted by
+/// `vla_models::nn`), GFLOP/s, and its fraction of the GEMM probe's rate.
+pub(crate) fn with_flops(mut extra: Value, flops: u64, secs: f64, probe: f64) -> Value {
+    let g = flops as f64 / 1e9;
+    if let Value::Object(o) = &mut extra {
+        o.insert("gflop".into(), json!((g * 10.0).round() / 10.0));
+        o.insert("gflops_per_s".into(), json!((g / secs).round()));
+        o.insert("probe_gflops".into(), json!(probe));
+        o.insert("fraction_of_probe".into(), json!((g / secs / probe * 1000.0).round() / 1000.0));
+    }
+    extra
+}
+
 fn bench_decoder(a: BenchArgs) -> anyhow::Result<()> {
     let dir = a.checkpoint.clone().unwrap_or_else(|| default_checkpoint("llama-bench"));
     if !dir.join("config.json").exists() {
@@ -206,11 +222,14 @@ fn bench_decoder(a: BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_decoder_torch.py", &dir, &a, &extra)? } else { Vec::new() };
     let cfg = w.decoder.config();
     let shape = json!({"n": a.n, "layers": w.decoder.num_layers(), "hidden": cfg.hidden_size, "vocab": cfg.vocab_size});
+    let probe = crate::bench_gemm::probe_gflops()?;
     let mut base = None;
     for (name, params) in a.configs() {
+        let f0 = vla_models::nn::matmul_flops();
         let (med, injected) = time_config(&w, params, &a)?;
+        let flops = (vla_models::nn::matmul_flops() - f0) / (a.warmup + a.iters) as u64;
         let base_s = *base.get_or_insert(med);
-        report(&a, name, med, base_s, injected, &torch, shape.clone());
+        report(&a, name, med, base_s, injected, &torch, with_flops(shape.clone(), flops, med, probe));
     }
     Ok(())
 }

@@ -8,7 +8,7 @@ use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{apply_lens_dtype, default_checkpoint, noise_images, median, report, torch_baseline, BenchArgs};
+use crate::bench::{apply_lens_dtype, default_checkpoint, median, noise_images, report, torch_baseline, with_flops, BenchArgs};
 
 fn observation() -> anyhow::Result<Observation> {
     Ok(Observation {
@@ -33,6 +33,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     }
     let torch = if a.torch { torch_baseline("bench_oft_torch.py", &dir, a, &[])? } else { Vec::new() };
     let obs = observation()?;
+    let probe = crate::bench_gemm::probe_gflops()?;
     let t0 = Instant::now();
     let mut policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), ..OftOptions::default() })?;
     apply_lens_dtype(a, &mut policy)?;
@@ -45,18 +46,19 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         let trace = params.is_some();
         let opts = PredictOptions { uaor: params, trace, ..PredictOptions::default() };
         let mut times = Vec::new();
-        let mut inj = 0;
+        let (mut inj, mut flops) = (0, 0);
         for i in 0..a.warmup + a.iters {
-            let t = Instant::now();
+            let (t, f0) = (Instant::now(), vla_models::nn::matmul_flops());
             let pred = policy.predict(&[(obs.clone(), opts.clone())])?;
             if i >= a.warmup {
                 times.push(t.elapsed().as_secs_f64());
             }
+            flops = vla_models::nn::matmul_flops() - f0;
             inj = pred.first().map(injected).unwrap_or(0);
         }
         let med = median(times);
         let base_s = *base.get_or_insert(med);
-        report(a, name, med, base_s, inj, &torch, json!({"layers": policy.info().num_layers}));
+        report(a, name, med, base_s, inj, &torch, with_flops(json!({"layers": policy.info().num_layers}), flops, med, probe));
     }
     Ok(())
 }

@@ -3,6 +3,7 @@
 mod bench;
 mod bench_load;
 mod bench_cogact;
+mod bench_gemm;
 mod bench_llava;
 mod bench_oft;
 mod bench_pi0;

@@ -19,6 +19,9 @@ use crate::Result;
 /// dtype (HF's eager attention); otherwise everything stays in the inputs' dtype.
 /// Returns `[B, H, S, hd]`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>, f32_softmax: bool) -> Result<Tensor> {
+    if let (Ok((b, h, s, hd)), Ok(t)) = (q.dims4(), k.dim(2)) {
+        super::count_matmul(2 * b * h * s, t, hd);
+    }
     if let Some(b) = blas::get() {
         if fused_applies(q, k, v, mask) {
             return fused(b, q, k, v, scale, mask);

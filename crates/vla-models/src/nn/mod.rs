@@ -6,6 +6,20 @@ pub mod blas;
 
 pub use attention::{attention, repeat_kv};
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Multiply-add FLOPs (2 per MAC) run by every `Linear` and [`attention`] of the process, for
+/// benchmarks' achieved-GFLOP/s figures; one relaxed add per call.
+static MATMUL_FLOPS: AtomicU64 = AtomicU64::new(0);
+
+pub fn matmul_flops() -> u64 {
+    MATMUL_FLOPS.load(Ordering::Relaxed)
+}
+
+pub(crate) fn count_matmul(m: usize, n: usize, k: usize) {
+    MATMUL_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
+}
+
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
 
@@ -55,6 +69,9 @@ impl Linear {
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let w = self.inner.weight();
+        if let (Some(&k), Ok(n)) = (x.dims().last(), w.dim(0)) {
+            count_matmul(x.elem_count() / k.max(1), n, k);
+        }
         match blas::get() {
             Some(b) if x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 => {
                 let y = b.linear(x, w)?;

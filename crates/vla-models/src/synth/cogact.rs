@@ -23,7 +23,7 @@ const UNNORM_KEY: &str = "fractal20220817_data";
 fn dit_config(size: Size, token_size: usize) -> (String, DitConfig) {
     match size {
         Size::Tiny => ("DiT-tiny".into(), DitConfig { depth: 2, hidden_size: 32, num_heads: 2, token_size, ..DitConfig::default() }),
-        Size::Bench => ("DiT-S".into(), DitConfig { depth: 6, hidden_size: 384, num_heads: 4, token_size, ..DitConfig::default() }),
+        Size::Bench | Size::Width7b => ("DiT-S".into(), DitConfig { depth: 6, hidden_size: 384, num_heads: 4, token_size, ..DitConfig::default() }),
     }
 }
 

@@ -14,6 +14,7 @@ pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {
     let (s, vocab) = match size {
         Size::Tiny => (LlamaSize::TINY, 512),
         Size::Bench => (LlamaSize::BENCH, 32064),
+        Size::Width7b => (LlamaSize::WIDTH_7B, 32000),
     };
     let mut ts = TensorSet::new(seed, dtype);
     llama(&mut ts, "", &s, vocab)?;

@@ -24,12 +24,13 @@ struct Sizes {
 }
 
 /// `vit` = [hidden, intermediate, configured layers, heads]; `lm` = [hidden, intermediate, layers, heads, kv heads].
-fn sizes(size: Size) -> Sizes {
-    match size {
+fn sizes(size: Size) -> Result<Sizes> {
+    Ok(match size {
         Size::Tiny => Sizes { vit: [32, 64, 3, 2], lm: [64, 128, 4, 4, 2], base_vocab: 256 },
         // Qwen2-0.5B's width, vocabulary and head layout on 8 layers; a 6-layer SigLIP.
         Size::Bench => Sizes { vit: [384, 1536, 6, 6], lm: [896, 4864, 8, 14, 2], base_vocab: 151_643 },
-    }
+        Size::Width7b => return Err(crate::Error::Config("size `7b-width` exists for llama, openvla-oft and cogact".into())),
+    })
 }
 
 /// GPT-2's byte → printable character table (byte-level BPE).
@@ -147,7 +148,7 @@ fn statistics() -> String {
 /// Writes the checkpoint into `dir` (created if needed).
 pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {
     create_dir(dir)?;
-    let s = sizes(size);
+    let s = sizes(size)?;
     let rows = (s.base_vocab + SPECIALS.len()).div_ceil(64) * 64;
     write_json(&dir.join("tokenizer.json"), &tokenizer(s.base_vocab))?;
     write_json(&dir.join("tokenizer_config.json"), &json!({"model_max_length": 32768, "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>", "tokenizer_class": "Qwen2Tokenizer"}))?;

@@ -23,6 +23,10 @@ pub enum Size {
     Tiny,
     /// The benchmark size (decoder: 8 layers, d 1024, vocab 32064).
     Bench,
+    /// Llama-2-7B's layer width on 2 layers (d 4096, 32 heads, MLP 11008) with the bench
+    /// ViTs: where a 7B model's time goes, at a size this machine can hold (`synth llama`,
+    /// `openvla-oft` and `cogact` only).
+    Width7b,
 }
 
 impl std::str::FromStr for Size {
@@ -31,7 +35,8 @@ impl std::str::FromStr for Size {
         match s {
             "tiny" => Ok(Size::Tiny),
             "bench" => Ok(Size::Bench),
-            other => Err(Error::Config(format!("size `{other}` is not one of tiny, bench"))),
+            "7b-width" => Ok(Size::Width7b),
+            other => Err(Error::Config(format!("size `{other}` is not one of tiny, bench, 7b-width"))),
         }
     }
 }

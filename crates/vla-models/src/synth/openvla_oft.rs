@@ -30,6 +30,8 @@ impl LlamaSize {
     /// The benchmark decoder: 8 layers, d 1024, 8 heads, MLP 2752.
     pub(crate) const BENCH: Self = Self { d: 1024, layers: 8, heads: 8, inter: 2752 };
     pub(crate) const TINY: Self = Self { d: 64, layers: 4, heads: 4, inter: 128 };
+    /// Llama-2-7B's layer on 2 layers.
+    pub(crate) const WIDTH_7B: Self = Self { d: 4096, layers: 2, heads: 32, inter: 11008 };
 }
 
 pub(crate) struct Sizes {
@@ -47,10 +49,10 @@ pub(crate) fn sizes(size: Size) -> Sizes {
             llm: LlamaSize::TINY,
             min_vocab: 0,
         },
-        Size::Bench => Sizes {
+        Size::Bench | Size::Width7b => Sizes {
             dino: VitSize { embed: 384, depth: 6, heads: 6, mlp_ratio: 4.0 },
             siglip: VitSize { embed: 384, depth: 6, heads: 6, mlp_ratio: 3.7362 },
-            llm: LlamaSize::BENCH,
+            llm: if size == Size::Bench { LlamaSize::BENCH } else { LlamaSize::WIDTH_7B },
             min_vocab: 32064,
         },
     }

@@ -32,13 +32,14 @@ struct Sizes {
     vocab: usize,
 }
 
-fn sizes(size: Size) -> Sizes {
-    match size {
+fn sizes(size: Size) -> Result<Sizes> {
+    Ok(match size {
         Size::Tiny => Sizes { vit: [32, 64, 2, 2], vlm: [64, 2, 128, 4, 1, 16], expert: [32, 2, 64, 4, 1, 16], vocab: 384 },
         // Half of gemma_2b / gemma_300m's widths on 4 layers, a 4-layer SigLIP, a 32k vocabulary:
         // the prefix (816 tokens) and the 10 expert steps both cost enough to time on a CPU.
         Size::Bench => Sizes { vit: [384, 1536, 4, 6], vlm: [1024, 4, 4096, 8, 1, 128], expert: [512, 4, 2048, 8, 1, 128], vocab: 32_768 },
-    }
+        Size::Width7b => return Err(crate::Error::Config("size `7b-width` exists for llama, openvla-oft and cogact".into())),
+    })
 }
 
 fn variant(t: &Tower) -> Value {
@@ -121,7 +122,7 @@ fn norm_stats() -> Value {
 /// Writes the checkpoint into `dir` (created if needed).
 pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {
     create_dir(&dir.join("assets").join(ASSET))?;
-    let s = sizes(size);
+    let s = sizes(size)?;
     let mut ts = TensorSet::new(seed, dtype);
     vision(&mut ts, &s)?;
     tower(&mut ts, &format!("{ROOT}paligemma.model.language_model."), &s.vlm)?;

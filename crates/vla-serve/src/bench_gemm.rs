@@ -1,0 +1,72 @@
+//! `vla-serve bench gemm`: GEMM throughput (`x [M, K] · wᵀ`, a Linear) of candle's kernel, the
+//! opt-in system BLAS and (with `--torch`) PyTorch, at a large probe shape that measures the
+//! cores' usable peak and at the shapes the policies run.
+
+use std::time::Instant;
+
+use candle_core::{Device, Module, Tensor};
+use serde_json::json;
+
+use crate::bench::{median, torch_baseline, BenchArgs};
+
+/// (M, K, N): the peak probe (a 7B layer's projection over 600 tokens), the 7B lens (56 action
+/// rows through a 32k head), the bench MLP and the bench lens.
+pub(crate) const SHAPES: [(usize, usize, usize); 4] = [(600, 4096, 4096), (56, 4096, 32000), (702, 1024, 2752), (56, 1024, 32064)];
+
+/// Median seconds of `f` over the bench's warm-up and iterations.
+fn time(a: &BenchArgs, f: impl Fn() -> candle_core::Result<Tensor>) -> anyhow::Result<f64> {
+    time_n(a.warmup, a.iters, f)
+}
+
+fn time_n(warmup: usize, iters: usize, f: impl Fn() -> candle_core::Result<Tensor>) -> anyhow::Result<f64> {
+    let mut times = Vec::new();
+    for i in 0..warmup + iters {
+        let t = Instant::now();
+        f()?;
+        if i >= warmup {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(median(times))
+}
+
+/// GFLOP/s of our f32 Linear (the BLAS when active) at the probe shape, median of 10: the
+/// peak the policy benches divide their achieved rate by.
+pub(crate) fn probe_gflops() -> anyhow::Result<f64> {
+    let (m, k, n) = SHAPES[0];
+    let (x, w) = (Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?, Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?);
+    let lin = vla_models::nn::Linear::new(w, None);
+    Ok(gflops(m, k, n, time_n(2, 10, || lin.forward(&x))?))
+}
+
+fn gflops(m: usize, k: usize, n: usize, s: f64) -> f64 {
+    (2.0 * (m * k * n) as f64 / s / 1e9 * 10.0).round() / 10.0
+}
+
+pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
+    let torch = if a.torch { torch_baseline("bench_gemm_torch.py", std::path::Path::new("-"), a, &[])? } else { Vec::new() };
+    let dtype = a.dtype.dtype();
+    let blas = vla_models::nn::blas::get().filter(|_| dtype == candle_core::DType::F32);
+    for (m, k, n) in SHAPES {
+        let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?.to_dtype(dtype)?;
+        let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?.to_dtype(dtype)?;
+        // candle_nn::Linear's own 2-D path: a matmul against the transposed view.
+        let candle_s = time(a, || x.matmul(&w.t()?))?;
+        let blas_s = match blas {
+            Some(b) => Some(time(a, || b.linear(&x, &w))?),
+            None => None,
+        };
+        let name = format!("{m}x{k}x{n}");
+        let t = torch.iter().find(|r| r["config"] == name.as_str());
+        println!(
+            "{}",
+            json!({
+                "config": name, "dtype": format!("{:?}", a.dtype).to_lowercase(), "threads": a.threads, "iters": a.iters,
+                "gflop": gflops(m, k, n, 1.0), "candle_s": candle_s, "candle_gflops": gflops(m, k, n, candle_s),
+                "blas_s": blas_s, "blas_gflops": blas_s.map(|s| gflops(m, k, n, s)),
+                "torch_s": t.and_then(|r| r["median_s"].as_f64()), "torch_gflops": t.and_then(|r| r["gflops"].as_f64()),
+            })
+        );
+    }
+    Ok(())
+}
