@@ -198,6 +198,47 @@ pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: u
     println!("{rec}");
 }
 
+/// A `/proc/self/status` memory line (`VmRSS`, `VmHWM`: the peak) in MB; 0 where unreadable.
+pub(crate) fn rss_mb(field: &str) -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let kb = status
+        .lines()
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':')?.trim().strip_suffix("kB")?.trim().parse::<f64>().ok());
+    kb.unwrap_or(0.0) / 1024.0
+}
+
+/// Elements of every `*.safetensors` tensor under `dir`, from the headers alone.
+fn checkpoint_elements(dir: &Path) -> anyhow::Result<u64> {
+    use std::io::Read;
+    let mut total = 0u64;
+    for entry in std::fs::read_dir(dir)? {
+        let path = entry?.path();
+        if path.extension().is_some_and(|e| e == "safetensors") {
+            let mut f = std::fs::File::open(&path)?;
+            let mut len = [0u8; 8];
+            f.read_exact(&mut len)?;
+            let mut header = vec![0u8; usize::try_from(u64::from_le_bytes(len))?];
+            f.read_exact(&mut header)?;
+            let header: serde_json::Map<String, Value> = serde_json::from_slice(&header)?;
+            let shapes = header.values().filter_map(|t| t.get("shape")?.as_array().cloned());
+            total += shapes.map(|s| s.iter().filter_map(Value::as_u64).product::<u64>()).sum::<u64>();
+        }
+    }
+    Ok(total)
+}
+
+/// Peak RSS beside the weights' bytes in the served dtype (the ≤ 1.2× target of issue 9).
+pub(crate) fn memory_fields(dir: &Path, dtype: candle_core::DType, rss_before_mb: f64) -> anyhow::Result<Value> {
+    let weights_mb = checkpoint_elements(dir)? as f64 * dtype.size_in_bytes() as f64 / (1 << 20) as f64;
+    let peak = rss_mb("VmHWM");
+    let r = |v: f64| (v * 10.0).round() / 10.0;
+    Ok(json!({
+        "weights_mb": r(weights_mb), "rss_before_load_mb": r(rss_before_mb), "peak_rss_mb": r(peak),
+        "rss_after_mb": r(rss_mb("VmRSS")), "peak_over_weights": (peak / weights_mb * 1000.0).round() / 1000.0,
+        "peak_minus_baseline_over_weights": ((peak - rss_before_mb) / weights_mb * 1000.0).round() / 1000.0,
+    }))
+}
+
 /// Adds the achieved matmul rate to a report's extra fields: GFLOP per forward (counted by
 /// `vla_models::nn`), GFLOP/s, and its fraction of the GEMM probe's rate.
 pub(crate) fn with_flops(mut extra: Value, flops: u64, secs: f64, probe: f64) -> Value {

@@ -33,14 +33,17 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     }
     let torch = if a.torch { torch_baseline("bench_oft_torch.py", &dir, a, &[])? } else { Vec::new() };
     let obs = observation()?;
-    let probe = crate::bench_gemm::probe_gflops()?;
+    let rss_before = crate::bench::rss_mb("VmRSS");
     let t0 = Instant::now();
     let mut policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), ..OftOptions::default() })?;
     apply_lens_dtype(a, &mut policy)?;
     let load_s = t0.elapsed().as_secs_f64();
     policy.predict(&[(obs.clone(), PredictOptions::default())])?;
     let cold = t0.elapsed().as_secs_f64();
-    report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s}));
+    let memory = crate::bench::memory_fields(&dir, a.dtype.dtype(), rss_before)?;
+    report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
+    // After the cold start, so its buffers do not raise the peak RSS above.
+    let probe = crate::bench_gemm::probe_gflops()?;
     let mut base = None;
     for (name, params) in a.configs() {
         let trace = params.is_some();

@@ -1,12 +1,22 @@
-//! The model safetensors of a checkpoint directory, validated on open and memory-mapped.
+//! The model safetensors of a checkpoint directory, validated on open and read tensor by
+//! tensor with positioned reads straight into each tensor's own buffer.
+//!
+//! Not mmap: a mapped checkpoint's pages stay resident while the converted copies are built,
+//! so loading peaked at file + weights (1.5× the f32 weights, 2× in bf16). Here the peak is
+//! the weights plus one tensor in flight, and a tensor stored in the served dtype is read once
+//! with no copy at all.
 
 use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
 use std::io::Read;
+use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
-use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::VarBuilder;
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
 
 use crate::{Error, Result};
 
@@ -22,6 +32,8 @@ struct TensorMeta {
     shape: Vec<usize>,
     /// Index into `Weights::files`.
     file: usize,
+    /// Absolute byte offset of the data in that file.
+    offset: u64,
 }
 
 /// The model weights of a checkpoint: one `model.safetensors`, or the shards named by
@@ -30,8 +42,14 @@ struct TensorMeta {
 pub struct Weights {
     dir: PathBuf,
     files: Vec<PathBuf>,
-    tensors: BTreeMap<String, TensorMeta>,
-    st: MmapedSafetensors,
+    reader: Reader,
+}
+
+/// The open files and the tensor table; cheap to clone into a `VarBuilder` backend.
+#[derive(Clone)]
+struct Reader {
+    handles: Arc<Vec<File>>,
+    tensors: Arc<BTreeMap<String, TensorMeta>>,
 }
 
 impl std::fmt::Debug for Weights {
@@ -39,7 +57,7 @@ impl std::fmt::Debug for Weights {
         f.debug_struct("Weights")
             .field("dir", &self.dir)
             .field("files", &self.files)
-            .field("tensors", &self.tensors.len())
+            .field("tensors", &self.reader.tensors.len())
             .finish()
     }
 }
@@ -111,6 +129,7 @@ impl Weights {
         let weights = Self::from_files(&dir, files)?;
         for (tensor, shard) in &index.weight_map {
             let in_shard = weights
+                .reader
                 .tensors
                 .get(tensor)
                 .map(|m| weights.files[m.file].file_name() == Some(std::ffi::OsStr::new(shard)));
@@ -130,14 +149,17 @@ impl Weights {
     /// Open an explicit list of safetensors files (the directory is used for messages only).
     pub fn from_files(dir: impl AsRef<Path>, files: Vec<PathBuf>) -> Result<Self> {
         let mut tensors = BTreeMap::new();
+        let mut handles = Vec::with_capacity(files.len());
         for (i, file) in files.iter().enumerate() {
-            for (name, (dtype, shape)) in read_header(file)? {
+            handles.push(File::open(file).map_err(|source| Error::Io { path: file.clone(), source })?);
+            for (name, (dtype, shape, offset)) in read_header(file)? {
                 if let Some(prev) = tensors.insert(
                     name.clone(),
                     TensorMeta {
                         dtype,
                         shape,
                         file: i,
+                        offset,
                     },
                 ) {
                     return Err(Error::Checkpoint {
@@ -150,17 +172,10 @@ impl Weights {
                 }
             }
         }
-        // SAFETY: the files are mapped read-only; as with every mmapped checkpoint loader, they
-        // must not be modified while this `Weights` (or a VarBuilder made from it) is alive.
-        let st = unsafe { MmapedSafetensors::multi(&files) }.map_err(|e| Error::Checkpoint {
-            path: dir.as_ref().to_path_buf(),
-            message: format!("cannot map safetensors files: {e}"),
-        })?;
         Ok(Self {
             dir: dir.as_ref().to_path_buf(),
             files,
-            tensors,
-            st,
+            reader: Reader { handles: Arc::new(handles), tensors: Arc::new(tensors) },
         })
     }
 
@@ -176,28 +191,28 @@ impl Weights {
 
     /// All tensor names, sorted.
     pub fn keys(&self) -> impl Iterator<Item = &str> {
-        self.tensors.keys().map(String::as_str)
+        self.reader.tensors.keys().map(String::as_str)
     }
 
     /// The number of tensors.
     pub fn len(&self) -> usize {
-        self.tensors.len()
+        self.reader.tensors.len()
     }
 
     /// Whether there are no tensors.
     pub fn is_empty(&self) -> bool {
-        self.tensors.is_empty()
+        self.reader.tensors.is_empty()
     }
 
     /// Whether a tensor of that exact name exists.
     pub fn contains(&self, name: &str) -> bool {
-        self.tensors.contains_key(name)
+        self.reader.tensors.contains_key(name)
     }
 
     /// Whether any tensor name starts with `prefix` (layout detection, e.g.
     /// `model.paligemma_with_expert.` for a LeRobot π0 checkpoint).
     pub fn has_prefix(&self, prefix: &str) -> bool {
-        self.tensors
+        self.reader.tensors
             .range(prefix.to_string()..)
             .next()
             .is_some_and(|(k, _)| k.starts_with(prefix))
@@ -205,7 +220,7 @@ impl Weights {
 
     /// The names starting with `prefix`, sorted.
     pub fn keys_with_prefix<'a>(&'a self, prefix: &'a str) -> impl Iterator<Item = &'a str> + 'a {
-        self.tensors
+        self.reader.tensors
             .range(prefix.to_string()..)
             .map(|(k, _)| k.as_str())
             .take_while(move |k| k.starts_with(prefix))
@@ -218,17 +233,17 @@ impl Weights {
 
     /// The stored shape of a tensor, from the header.
     pub fn shape(&self, name: &str) -> Option<&[usize]> {
-        self.tensors.get(name).map(|m| m.shape.as_slice())
+        self.reader.tensors.get(name).map(|m| m.shape.as_slice())
     }
 
     /// The stored dtype of a tensor as the header names it (`BF16`, `F32`, ...).
     pub fn stored_dtype(&self, name: &str) -> Option<&str> {
-        self.tensors.get(name).map(|m| m.dtype.as_str())
+        self.reader.tensors.get(name).map(|m| m.dtype.as_str())
     }
 
     /// The file holding a tensor.
     pub fn file_of(&self, name: &str) -> Option<&Path> {
-        self.tensors.get(name).map(|m| self.files[m.file].as_path())
+        self.reader.tensors.get(name).map(|m| self.files[m.file].as_path())
     }
 
     /// Load a tensor, checking its shape against `expected` before reading data: missing →
@@ -241,7 +256,7 @@ impl Weights {
         dtype: DType,
         device: &Device,
     ) -> Result<Tensor> {
-        let meta = self.tensors.get(name).ok_or_else(|| Error::MissingTensor {
+        let meta = self.reader.tensors.get(name).ok_or_else(|| Error::MissingTensor {
             name: name.to_string(),
             expected: expected.to_vec(),
         })?;
@@ -276,30 +291,97 @@ impl Weights {
 
     /// Load a tensor in its stored dtype.
     pub fn load_stored(&self, name: &str, device: &Device) -> Result<Tensor> {
-        let meta = self.tensors.get(name).ok_or_else(|| Error::MissingTensor {
+        let meta = self.reader.tensors.get(name).ok_or_else(|| Error::MissingTensor {
             name: name.to_string(),
             expected: vec![],
         })?;
-        self.st.load(name, device).map_err(|e| Error::Checkpoint {
+        let t = self.reader.read(name, None).map_err(|e| Error::Checkpoint {
             path: self.files[meta.file].clone(),
             message: format!("reading tensor `{name}`: {e}"),
-        })
+        })?;
+        Ok(t.to_device(device)?)
     }
 
-    /// A candle `VarBuilder` over these files (its own mmaps) producing `dtype` on `device`.
+    /// A candle `VarBuilder` over these files producing `dtype` on `device`.
     /// Use [`get_checked`] on it for typed missing/shape errors.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
-        // SAFETY: see `from_files`.
-        let st =
-            unsafe { MmapedSafetensors::multi(&self.files) }.map_err(|e| Error::Checkpoint {
-                path: self.dir.clone(),
-                message: format!("cannot map safetensors files: {e}"),
-            })?;
-        Ok(VarBuilder::from_backend(
-            Box::new(st),
-            dtype,
-            device.clone(),
-        ))
+        Ok(VarBuilder::from_backend(Box::new(self.reader.clone()), dtype, device.clone()))
+    }
+}
+
+impl Reader {
+    /// One tensor from its file, converted to `dtype` (default: as stored) on the CPU.
+    fn read(&self, name: &str, dtype: Option<DType>) -> candle_core::Result<Tensor> {
+        let meta = self.tensors.get(name).ok_or_else(|| candle_core::Error::CannotFindTensor { path: name.to_string() })?;
+        let file = &self.handles[meta.file];
+        let n: usize = meta.shape.iter().product();
+        let shape = meta.shape.as_slice();
+        let dev = &Device::Cpu;
+        match (meta.dtype.as_str(), dtype) {
+            // The checkpoints' usual case served in f32: convert in parallel, SIMD, one pass.
+            ("BF16", Some(DType::F32)) => {
+                let raw: Vec<half::bf16> = read_vec(file, meta.offset, n)?;
+                let mut out = vec![0f32; n];
+                out.par_chunks_mut(1 << 16).zip(raw.par_chunks(1 << 16)).for_each(|(o, r)| r.convert_to_f32_slice(o));
+                Tensor::from_vec(out, shape, dev)
+            }
+            (stored, want) => {
+                let t = match stored {
+                    "F32" => Tensor::from_vec(read_vec::<f32>(file, meta.offset, n)?, shape, dev)?,
+                    "BF16" => Tensor::from_vec(read_vec::<half::bf16>(file, meta.offset, n)?, shape, dev)?,
+                    "F16" => Tensor::from_vec(read_vec::<half::f16>(file, meta.offset, n)?, shape, dev)?,
+                    "F64" => Tensor::from_vec(read_vec::<f64>(file, meta.offset, n)?, shape, dev)?,
+                    "U8" | "BOOL" => Tensor::from_vec(read_vec::<u8>(file, meta.offset, n)?, shape, dev)?,
+                    "U32" => Tensor::from_vec(read_vec::<u32>(file, meta.offset, n)?, shape, dev)?,
+                    "I64" => Tensor::from_vec(read_vec::<i64>(file, meta.offset, n)?, shape, dev)?,
+                    other => candle_core::bail!("tensor `{name}`: stored dtype {other} is not supported"),
+                };
+                match want {
+                    Some(d) => t.to_dtype(d),
+                    None => Ok(t),
+                }
+            }
+        }
+    }
+}
+
+/// Plain numeric element types whose little-endian bytes safetensors stores.
+trait Pod: Copy + Default {}
+impl Pod for f32 {}
+impl Pod for f64 {}
+impl Pod for u8 {}
+impl Pod for u32 {}
+impl Pod for i64 {}
+impl Pod for half::bf16 {}
+impl Pod for half::f16 {}
+
+/// `n` elements read at `offset` into a fresh vector (one positioned read, no staging copy).
+fn read_vec<T: Pod>(file: &File, offset: u64, n: usize) -> candle_core::Result<Vec<T>> {
+    #[cfg(target_endian = "big")]
+    compile_error!("safetensors data is little-endian; this reader assumes a little-endian host");
+    let mut v = vec![T::default(); n];
+    // SAFETY: `T` is a plain numeric type (every bit pattern valid), so its buffer may be
+    // viewed as `n · size_of::<T>()` bytes and filled from the file.
+    let bytes = unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut u8, std::mem::size_of_val(v.as_slice())) };
+    file.read_exact_at(bytes, offset).map_err(|e| candle_core::Error::Msg(format!("read of {} bytes at {offset}: {e}", bytes.len())))?;
+    Ok(v)
+}
+
+impl candle_nn::var_builder::SimpleBackend for Reader {
+    fn get(&self, s: Shape, name: &str, _: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let found = self.tensors.get(name).map(|m| m.shape.clone());
+        if let Some(found) = found.filter(|f| f.as_slice() != s.dims()) {
+            return Err(candle_core::Error::UnexpectedShape { msg: format!("shape mismatch for {name}"), expected: s, got: found.into() }.bt());
+        }
+        self.get_unchecked(name, dtype, dev)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.read(name, Some(dtype))?.to_device(dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
     }
 }
 
@@ -342,7 +424,8 @@ fn dtype_size(dtype: &str) -> Option<usize> {
     })
 }
 
-type Header = Vec<(String, (String, Vec<usize>))>;
+/// Per tensor: dtype, shape and the absolute offset of its data.
+type Header = Vec<(String, (String, Vec<usize>, u64))>;
 
 /// Parse and check a safetensors header against the file size: every tensor's byte range must
 /// match its dtype × shape and lie inside the data section.
@@ -406,7 +489,7 @@ fn read_header(path: &Path) -> Result<Header> {
                 "truncated safetensors file: tensor `{name}` ends at data byte {end} but the data section has {data_len} bytes"
             )));
         }
-        out.push((name.clone(), (e.dtype, e.shape)));
+        out.push((name.clone(), (e.dtype, e.shape, 8 + header_len + begin)));
     }
     Ok(out)
 }
