@@ -39,6 +39,33 @@ pub(crate) fn probe_gflops() -> anyhow::Result<f64> {
     Ok(gflops(m, k, n, time_n(2, 10, || lin.forward(&x))?))
 }
 
+/// Read bandwidth (GB/s) of both cores summing a 512 MiB buffer, best of 5: what bounds a
+/// one-row GEMV through a large weight.
+pub(crate) fn bandwidth_gbs() -> anyhow::Result<f64> {
+    let data = vec![1f32; 128 << 20];
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let chunk = data.len().div_ceil(threads);
+    let mut best = 0f64;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let sum: f32 = std::thread::scope(|s| {
+            // 16 independent sums, so the loop vectorizes and memory, not the adds, binds.
+            let sum16 = |c: &[f32]| {
+                let acc = c.chunks_exact(16).fold([0f32; 16], |mut acc, x| {
+                    acc.iter_mut().zip(x).for_each(|(a, v)| *a += v);
+                    acc
+                });
+                acc.iter().sum::<f32>()
+            };
+            let parts: Vec<_> = data.chunks(chunk).map(|c| s.spawn(move || sum16(c))).collect();
+            parts.into_iter().map(|h| h.join().unwrap_or(0.0)).sum()
+        });
+        std::hint::black_box(sum);
+        best = best.max(std::mem::size_of_val(data.as_slice()) as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    Ok(best)
+}
+
 fn gflops(m: usize, k: usize, n: usize, s: f64) -> f64 {
     (2.0 * (m * k * n) as f64 / s / 1e9 * 10.0).round() / 10.0
 }

@@ -25,6 +25,32 @@ fn injected(pred: &vla_models::policies::Prediction) -> usize {
     }
 }
 
+/// The `entropy` line's overhead against its cost bound (issue 9): the lean lens' extra
+/// matmuls (56 action rows through the LM head per measured layer, plus the reinjection) at
+/// the probe's GFLOP/s, or the LM head's bytes once per lens at the measured bandwidth,
+/// whichever is slower; and against PyTorch's every-position lens (the author's patch), when
+/// the reference ran.
+fn with_lens_bound(mut extra: serde_json::Value, overhead_s: f64, extra_flops: u64, probe: f64, bandwidth: f64, torch: &[serde_json::Value]) -> serde_json::Value {
+    const ACTION_ROWS: f64 = 56.0;
+    let flops = extra_flops as f64;
+    // Each lens call is 2·rows·V·d FLOPs over V·d f32 weights.
+    let bytes = flops / (2.0 * ACTION_ROWS) * 4.0;
+    let bound = (flops / (probe * 1e9)).max(bytes / (bandwidth * 1e9));
+    let t = |c: &str| torch.iter().find(|r| r["config"] == c).and_then(|r| r["median_s"].as_f64());
+    let full = t("entropy_full_lens").zip(t("off")).map(|(f, o)| f - o);
+    let r = |v: f64| (v * 1e4).round() / 1e4;
+    if let Some(o) = extra.as_object_mut() {
+        o.insert("overhead_s".into(), json!(r(overhead_s)));
+        o.insert("lens_bytes_gb".into(), json!(r(bytes / 1e9)));
+        o.insert("bandwidth_gbs".into(), json!(r(bandwidth)));
+        o.insert("lens_bound_s".into(), json!(r(bound)));
+        o.insert("overhead_over_bound".into(), json!(r(overhead_s / bound)));
+        o.insert("torch_full_lens_overhead_s".into(), json!(full.map(r)));
+        o.insert("overhead_over_torch_full_lens".into(), json!(full.map(|f| r(overhead_s / f))));
+    }
+    extra
+}
+
 pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let dir = a.checkpoint.clone().unwrap_or_else(|| default_checkpoint("oft-bench"));
     if !dir.join("config.json").exists() {
@@ -44,6 +70,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
     // After the cold start, so its buffers do not raise the peak RSS above.
     let probe = crate::bench_gemm::probe_gflops()?;
+    let bandwidth = crate::bench_gemm::bandwidth_gbs()?;
     let mut base = None;
     for (name, params) in a.configs() {
         let trace = params.is_some();
@@ -60,8 +87,12 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
             inj = pred.first().map(injected).unwrap_or(0);
         }
         let med = median(times);
-        let base_s = *base.get_or_insert(med);
-        report(a, name, med, base_s, inj, &torch, with_flops(json!({"layers": policy.info().num_layers}), flops, med, probe));
+        let (base_s, base_flops) = *base.get_or_insert((med, flops));
+        let mut extra = with_flops(json!({"layers": policy.info().num_layers}), flops, med, probe);
+        if name == "entropy" {
+            extra = with_lens_bound(extra, med - base_s, flops.saturating_sub(base_flops), probe, bandwidth, &torch);
+        }
+        report(a, name, med, base_s, inj, &torch, extra);
     }
     Ok(())
 }
