@@ -73,7 +73,7 @@ fn gflops(m: usize, k: usize, n: usize, s: f64) -> f64 {
 pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_gemm_torch.py", std::path::Path::new("-"), a, &[])? } else { Vec::new() };
     let dtype = a.dtype.dtype();
-    let blas = vla_models::nn::blas::get().filter(|_| dtype == candle_core::DType::F32);
+    let blas = vla_models::nn::blas::get().filter(|b| dtype == candle_core::DType::F32 || (dtype == candle_core::DType::BF16 && b.has_bf16()));
     for (m, k, n) in SHAPES {
         let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?.to_dtype(dtype)?;
         let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?.to_dtype(dtype)?;

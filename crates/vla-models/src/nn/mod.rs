@@ -73,7 +73,7 @@ impl Module for Linear {
             count_matmul(x.elem_count() / k.max(1), n, k);
         }
         match blas::get() {
-            Some(b) if x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32 => {
+            Some(b) if x.device().is_cpu() && x.dtype() == w.dtype() && (x.dtype() == DType::F32 || (x.dtype() == DType::BF16 && b.has_bf16())) => {
                 let y = b.linear(x, w)?;
                 match self.inner.bias() {
                     Some(bias) => y.broadcast_add(bias),
