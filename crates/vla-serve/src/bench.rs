@@ -146,7 +146,12 @@ fn time_config(w: &Workload, params: Option<Params>, a: &BenchArgs) -> anyhow::R
 /// Runs a `tools/reference` timing script with the shared flags; its JSON lines.
 pub(crate) fn torch_baseline(script: &str, dir: &Path, a: &BenchArgs, extra: &[String]) -> anyhow::Result<Vec<Value>> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference").join(script);
-    let out = Command::new("python3")
+    let mut cmd = Command::new("python3");
+    if vla_models::nn::blas::set_wait_policy() {
+        // Ours, set for MKL's threads in this process: PyTorch's must keep their default.
+        cmd.env_remove("OMP_WAIT_POLICY");
+    }
+    let out = cmd
         .arg(&script)
         .args(["--checkpoint", &dir.display().to_string(), "--dtype", &a.dtype_name(), "--threads", &a.threads.to_string()])
         .args(["--iters", &a.iters.to_string(), "--warmup", &a.warmup.to_string(), "--gamma", &a.gamma.to_string()])

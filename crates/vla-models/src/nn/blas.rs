@@ -32,6 +32,15 @@ pub struct Blas {
 
 static BLAS: OnceLock<Option<Blas>> = OnceLock::new();
 
+/// Set when loading the BLAS set `OMP_WAIT_POLICY` itself: child processes (the benchmarks'
+/// PyTorch baseline) must not inherit it, or their OpenMP threads sleep between ops too.
+static SET_WAIT_POLICY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether this process set `OMP_WAIT_POLICY` (see [`SET_WAIT_POLICY`]).
+pub fn set_wait_policy() -> bool {
+    SET_WAIT_POLICY.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// The library named by `VLA_SERVE_BLAS`, loaded on first use; `None` when unset or unloadable
 /// (logged once).
 pub fn get() -> Option<&'static Blas> {
@@ -57,6 +66,7 @@ impl Blas {
         // threads should sleep, not spin against candle's own worker threads on the same cores.
         if std::env::var_os("OMP_WAIT_POLICY").is_none() {
             std::env::set_var("OMP_WAIT_POLICY", "PASSIVE");
+            SET_WAIT_POLICY.store(true, std::sync::atomic::Ordering::Relaxed);
         }
         // SAFETY: loading a BLAS runs its initialisers, which have no preconditions; the
         // symbol types are the CBLAS / MKL service ABI.
