@@ -8,7 +8,7 @@
 # when writable), config via VLA_SERVE_CONFIG or `--config`, REST :8000, gRPC :50051,
 # runs as uid 10001, SIGTERM drains in-flight requests and exits 0.
 # BLAS: by default the image carries Intel MKL (from PyPI, ~450 MB of libraries) and serves every
-# CPU Linear and attention through it (VLA_SERVE_BLAS; BENCHMARKS.md: 1.9x -> 0.87x PyTorch's
+# CPU Linear and attention through it (VLA_SERVE_BLAS; BENCHMARKS.md: 1.9x -> 1.2x PyTorch's
 # time in f32). `--build-arg BLAS=none` builds a slim image on candle's own GEMM (the server then
 # logs that VLA_SERVE_BLAS could not be loaded and carries on).
 
