@@ -146,12 +146,7 @@ fn time_config(w: &Workload, params: Option<Params>, a: &BenchArgs) -> anyhow::R
 /// Runs a `tools/reference` timing script with the shared flags; its JSON lines.
 pub(crate) fn torch_baseline(script: &str, dir: &Path, a: &BenchArgs, extra: &[String]) -> anyhow::Result<Vec<Value>> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference").join(script);
-    let mut cmd = Command::new("python3");
-    if vla_models::nn::blas::set_wait_policy() {
-        // Ours, set for MKL's threads in this process: PyTorch's must keep their default.
-        cmd.env_remove("OMP_WAIT_POLICY");
-    }
-    let out = cmd
+    let out = Command::new("python3")
         .arg(&script)
         .args(["--checkpoint", &dir.display().to_string(), "--dtype", &a.dtype_name(), "--threads", &a.threads.to_string()])
         .args(["--iters", &a.iters.to_string(), "--warmup", &a.warmup.to_string(), "--gamma", &a.gamma.to_string()])
@@ -212,29 +207,12 @@ pub(crate) fn rss_mb(field: &str) -> f64 {
     kb.unwrap_or(0.0) / 1024.0
 }
 
-/// Elements of every `*.safetensors` tensor under `dir`, from the headers alone.
-fn checkpoint_elements(dir: &Path) -> anyhow::Result<u64> {
-    use std::io::Read;
-    let mut total = 0u64;
-    for entry in std::fs::read_dir(dir)? {
-        let path = entry?.path();
-        if path.extension().is_some_and(|e| e == "safetensors") {
-            let mut f = std::fs::File::open(&path)?;
-            let mut len = [0u8; 8];
-            f.read_exact(&mut len)?;
-            let mut header = vec![0u8; usize::try_from(u64::from_le_bytes(len))?];
-            f.read_exact(&mut header)?;
-            let header: serde_json::Map<String, Value> = serde_json::from_slice(&header)?;
-            let shapes = header.values().filter_map(|t| t.get("shape")?.as_array().cloned());
-            total += shapes.map(|s| s.iter().filter_map(Value::as_u64).product::<u64>()).sum::<u64>();
-        }
-    }
-    Ok(total)
-}
-
 /// Peak RSS beside the weights' bytes in the served dtype (the ≤ 1.2× target of issue 9).
 pub(crate) fn memory_fields(dir: &Path, dtype: candle_core::DType, rss_before_mb: f64) -> anyhow::Result<Value> {
-    let weights_mb = checkpoint_elements(dir)? as f64 * dtype.size_in_bytes() as f64 / (1 << 20) as f64;
+    // The model safetensors (the loaders' own header parse); small side files are not counted.
+    let weights = vla_models::checkpoint::Weights::open(dir)?;
+    let elements: usize = weights.keys().filter_map(|k| weights.shape(k)).map(|s| s.iter().product::<usize>()).sum();
+    let weights_mb = elements as f64 * dtype.size_in_bytes() as f64 / (1 << 20) as f64;
     let peak = rss_mb("VmHWM");
     let r = |v: f64| (v * 10.0).round() / 10.0;
     Ok(json!({

@@ -2,7 +2,7 @@
 //!
 //! - [`resolve`]: a local directory or `hf://org/repo[@revision]` (through the Hugging Face
 //!   cache; downloads only when online).
-//! - [`Weights`]: the model safetensors of a checkpoint directory (single or sharded, mmapped,
+//! - [`Weights`]: the model safetensors of a checkpoint directory (single or sharded, read per tensor,
 //!   validated on open) → candle [`VarBuilder`](candle_nn::VarBuilder), tensors by name with
 //!   an expected shape, key listing and layout probes.
 //! - [`TorchArchive`], [`load_state_dict`], [`read_nested_state_dict`]: PyTorch zip-pickle

@@ -198,7 +198,6 @@ impl Decoder {
         self.norm.forward(x)
     }
 
-    /// Logits of already-normed hidden states.
     /// Runs UaOR's logit lens through a copy of the LM head in `dtype` (e.g. BF16 to halve
     /// the bytes it reads per layer): an approximation, opt-in; the model's own dtype turns it
     /// off. The logits that pick tokens keep the full head.
@@ -216,6 +215,7 @@ impl Decoder {
         }
     }
 
+    /// Logits of already-normed hidden states.
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         let head = self.lm_head.as_ref().ok_or_else(|| Error::Config("this decoder has no lm_head".into()))?;
         Ok(head.forward(hidden)?)

@@ -28,9 +28,11 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
         }
         // bf16 with an f32 softmax: the same fused f32 core, between casts. Scores are not
         // rounded to bf16 before the softmax as eager torch does, so this is closer to exact.
-        let up = |t: &Tensor| t.to_dtype(DType::F32);
-        if f32_softmax && q.dtype() == DType::BF16 && q.device().is_cpu() && fused_applies(&up(q)?, &up(k)?, &up(v)?, mask) {
-            return Ok(fused(b, &up(q)?, &up(k)?, &up(v)?, scale, mask)?.to_dtype(DType::BF16)?);
+        if f32_softmax && q.dtype() == DType::BF16 && q.device().is_cpu() {
+            let (q, k, v) = (q.to_dtype(DType::F32)?, k.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?);
+            if fused_applies(&q, &k, &v, mask) {
+                return Ok(fused(b, &q, &k, &v, scale, mask)?.to_dtype(DType::BF16)?);
+            }
         }
     }
     let groups = q.dim(1)? / k.dim(1)?;

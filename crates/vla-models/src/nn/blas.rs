@@ -32,15 +32,6 @@ pub struct Blas {
 
 static BLAS: OnceLock<Option<Blas>> = OnceLock::new();
 
-/// Set when loading the BLAS set `OMP_WAIT_POLICY` itself: child processes (the benchmarks'
-/// PyTorch baseline) must not inherit it, or their OpenMP threads sleep between ops too.
-static SET_WAIT_POLICY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// Whether this process set `OMP_WAIT_POLICY` (see [`SET_WAIT_POLICY`]).
-pub fn set_wait_policy() -> bool {
-    SET_WAIT_POLICY.load(std::sync::atomic::Ordering::Relaxed)
-}
-
 /// The library named by `VLA_SERVE_BLAS`, loaded on first use; `None` when unset or unloadable
 /// (logged once).
 pub fn get() -> Option<&'static Blas> {
@@ -48,7 +39,7 @@ pub fn get() -> Option<&'static Blas> {
         let path = std::env::var("VLA_SERVE_BLAS").ok().filter(|p| !p.is_empty())?;
         match Blas::load(&path) {
             Ok(b) => {
-                tracing::info!(library = %path, "CPU f32 matmuls use the system BLAS");
+                tracing::info!(library = %path, bf16 = b.has_bf16(), "CPU matmuls use the system BLAS");
                 Some(b)
             }
             Err(e) => {
@@ -62,23 +53,32 @@ pub fn get() -> Option<&'static Blas> {
 
 impl Blas {
     fn load(path: &str) -> Result<Self, libloading::Error> {
-        // libgomp reads its wait policy when MKL's threading layer loads it: between calls its
-        // threads should sleep, not spin against candle's own worker threads on the same cores.
-        if std::env::var_os("OMP_WAIT_POLICY").is_none() {
+        // libgomp reads its wait policy once, when MKL's threading layer loads it: between
+        // calls its threads should sleep, not spin against candle's own worker threads on the
+        // same cores. The variable is ours only while loading, so child processes (the
+        // benchmarks' PyTorch baseline) keep their own default.
+        let ours = std::env::var_os("OMP_WAIT_POLICY").is_none();
+        if ours {
             std::env::set_var("OMP_WAIT_POLICY", "PASSIVE");
-            SET_WAIT_POLICY.store(true, std::sync::atomic::Ordering::Relaxed);
         }
         // SAFETY: loading a BLAS runs its initialisers, which have no preconditions; the
         // symbol types are the CBLAS / MKL service ABI.
-        unsafe {
+        let blas = unsafe {
             let lib = libloading::Library::new(path)?;
             if let Ok(layer) = lib.get::<unsafe extern "C" fn(i32) -> i32>(b"MKL_Set_Threading_Layer\0") {
                 layer(MKL_THREADING_GNU);
             }
             let sgemm = *lib.get::<Sgemm>(b"cblas_sgemm\0")?;
             let gemm_bf16 = lib.get::<GemmBf16>(b"cblas_gemm_bf16bf16f32\0").ok().map(|f| *f);
-            Ok(Self { sgemm, gemm_bf16, _lib: lib })
+            Self { sgemm, gemm_bf16, _lib: lib }
+        };
+        // One call loads the threading layer (and libgomp) now, while the variable is set.
+        let mut c = [0f32];
+        let _ = blas.sgemm(false, false, 1, 1, 1, 1.0, &[1.0], &[1.0], 0.0, &mut c);
+        if ours {
+            std::env::remove_var("OMP_WAIT_POLICY");
         }
+        Ok(blas)
     }
 
     /// Whether bf16 Linears can go through the library (MKL's bf16 GEMM).
@@ -99,30 +99,63 @@ impl Blas {
         }
         y.reshape(out)
     }
-}
 
-impl Blas {
     /// Row-major `c = alpha · op(a) · op(b) + beta · c` for `op(a)` `[m, k]`, `op(b)` `[k, n]`
     /// (`trans_*`: the slice holds the transpose), all densely packed.
     #[allow(clippy::too_many_arguments)]
     pub fn sgemm(&self, trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, alpha: f32, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) -> candle_core::Result<()> {
-        if a.len() < m * k || b.len() < k * n || c.len() < m * n {
-            return Err(candle_core::Error::Msg(format!("sgemm: slices shorter than [{m}, {k}] x [{k}, {n}]")));
-        }
-        let (lda, ldb) = (if trans_a { m } else { k }, if trans_b { k } else { n });
-        let t = |yes: bool| if yes { TRANS } else { NO_TRANS };
-        let i = |v: usize| i32::try_from(v).unwrap_or(i32::MAX);
-        // SAFETY: the slices hold at least the values their shapes and leading dimensions
-        // address (asserted above; the dims fit i32 for any tensor candle can allocate here).
+        let g = Gemm::new(trans_a, trans_b, m, n, k, (a.len(), b.len(), c.len()))?;
+        // SAFETY: `Gemm::new` checked that the slices hold what the shapes and leading
+        // dimensions address.
+        unsafe { (self.sgemm)(ROW_MAJOR, g.ta, g.tb, g.m, g.n, g.k, alpha, a.as_ptr(), g.lda, b.as_ptr(), g.ldb, beta, c.as_mut_ptr(), g.n) };
+        Ok(())
+    }
+
+    /// As [`Self::sgemm`] with bf16 operands, accumulated and written in f32 (`beta` 0).
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_bf16(&self, trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, a: &[half::bf16], b: &[half::bf16], c: &mut [f32]) -> candle_core::Result<()> {
+        let gemm = self.gemm_bf16.ok_or_else(|| candle_core::Error::Msg("blas: this library has no bf16 GEMM".into()))?;
+        let g = Gemm::new(trans_a, trans_b, m, n, k, (a.len(), b.len(), c.len()))?;
+        // SAFETY: as for `sgemm`; bf16 is 16 plain bits, the layout MKL's MKL_BF16 expects.
         unsafe {
-            (self.sgemm)(ROW_MAJOR, t(trans_a), t(trans_b), i(m), i(n), i(k), alpha, a.as_ptr(), i(lda), b.as_ptr(), i(ldb), beta, c.as_mut_ptr(), i(n))
+            gemm(ROW_MAJOR, g.ta, g.tb, g.m, g.n, g.k, 1.0, a.as_ptr() as *const u16, g.lda, b.as_ptr() as *const u16, g.ldb, 0.0, c.as_mut_ptr(), g.n)
         };
         Ok(())
     }
 }
 
+/// A GEMM call's CBLAS arguments, checked: every dimension fits `i32` and every slice holds
+/// what its shape and leading dimension address.
+struct Gemm {
+    ta: i32,
+    tb: i32,
+    m: i32,
+    n: i32,
+    k: i32,
+    lda: i32,
+    ldb: i32,
+}
+
+impl Gemm {
+    fn new(trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, (a, b, c): (usize, usize, usize)) -> candle_core::Result<Self> {
+        if a < m * k || b < k * n || c < m * n {
+            return Err(candle_core::Error::Msg(format!("gemm: slices shorter than [{m}, {k}] x [{k}, {n}]")));
+        }
+        let int = |v: usize| i32::try_from(v).map_err(|_| candle_core::Error::Msg(format!("gemm: dimension {v} exceeds i32")));
+        let t = |yes: bool| if yes { TRANS } else { NO_TRANS };
+        let (lda, ldb) = (if trans_a { m } else { k }, if trans_b { k } else { n });
+        Ok(Self { ta: t(trans_a), tb: t(trans_b), m: int(m)?, n: int(n)?, k: int(k)?, lda: int(lda)?, ldb: int(ldb)? })
+    }
+}
+
 /// The custom op: row-major `x [M, K]` times the transpose of `w [N, K]`.
 struct XwT(&'static Blas);
+
+/// The dense slice a contiguous layout covers.
+fn dense<'a, T>(data: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
+    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("blas linear: contiguous inputs only".into()))?;
+    Ok(&data[start..end])
+}
 
 impl CustomOp2 for XwT {
     fn name(&self) -> &'static str {
@@ -130,58 +163,29 @@ impl CustomOp2 for XwT {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        if let (CpuStorage::BF16(x), CpuStorage::BF16(w)) = (s1, s2) {
-            return self.bf16(x, l1, w, l2);
+        let ((m, k), (n, k2)) = (l1.shape().dims2()?, l2.shape().dims2()?);
+        if k != k2 {
+            return Err(candle_core::Error::Msg(format!("blas linear: x [{m}, {k}] vs w [{n}, {k2}]")));
         }
-        let (x, w) = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(w)) => (x, w),
+        let mut c = vec![0f32; m * n];
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(w)) => {
+                self.0.sgemm(false, true, m, n, k, 1.0, dense(x, l1)?, dense(w, l2)?, 0.0, &mut c)?;
+                CpuStorage::F32(c)
+            }
+            // bf16 · bf16ᵀ accumulated in f32, rounded to bf16 once at the end (as torch's
+            // bf16 Linear and candle's own bf16 matmul do).
+            (CpuStorage::BF16(x), CpuStorage::BF16(w)) => {
+                use half::slice::HalfFloatSliceExt;
+                use rayon::prelude::*;
+                self.0.gemm_bf16(false, true, m, n, k, dense(x, l1)?, dense(w, l2)?, &mut c)?;
+                let mut out = vec![half::bf16::ZERO; m * n];
+                out.par_chunks_mut(1 << 16).zip(c.par_chunks(1 << 16)).for_each(|(o, c)| o.convert_from_f32_slice(c));
+                CpuStorage::BF16(out)
+            }
             _ => return Err(candle_core::Error::Msg("blas linear: f32 or bf16 only".into())),
         };
-        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            return Err(candle_core::Error::Msg("blas linear: contiguous inputs only".into()));
-        };
-        let ((m, k), (n, k2)) = (l1.shape().dims2()?, l2.shape().dims2()?);
-        if k != k2 {
-            return Err(candle_core::Error::Msg(format!("blas linear: x [{m}, {k}] vs w [{n}, {k2}]")));
-        }
-        let (x, w) = (&x[x0..x1], &w[w0..w1]);
-        let mut c = vec![0f32; m * n];
-        let int = |v: usize| i32::try_from(v).map_err(|_| candle_core::Error::Msg(format!("blas linear: {v} exceeds i32")));
-        let (mi, ni, ki) = (int(m)?, int(n)?, int(k)?);
-        // SAFETY: the slices hold exactly m·k, n·k and m·n f32 values in row-major order, as
-        // the leading dimensions k, k and n say.
-        unsafe { (self.0.sgemm)(ROW_MAJOR, NO_TRANS, TRANS, mi, ni, ki, 1.0, x.as_ptr(), ki, w.as_ptr(), ki, 0.0, c.as_mut_ptr(), ni) };
-        Ok((CpuStorage::F32(c), Shape::from((m, n))))
-    }
-}
-
-impl XwT {
-    /// bf16 · bf16ᵀ accumulated in f32, rounded to bf16 once at the end (as torch's bf16
-    /// Linear and candle's own bf16 matmul do).
-    fn bf16(&self, x: &[half::bf16], l1: &Layout, w: &[half::bf16], l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        use half::slice::HalfFloatSliceExt;
-        let gemm = self.0.gemm_bf16.ok_or_else(|| candle_core::Error::Msg("blas linear: this library has no bf16 GEMM".into()))?;
-        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            return Err(candle_core::Error::Msg("blas linear: contiguous inputs only".into()));
-        };
-        let ((m, k), (n, k2)) = (l1.shape().dims2()?, l2.shape().dims2()?);
-        if k != k2 {
-            return Err(candle_core::Error::Msg(format!("blas linear: x [{m}, {k}] vs w [{n}, {k2}]")));
-        }
-        let (x, w) = (&x[x0..x1], &w[w0..w1]);
-        let mut c = vec![0f32; m * n];
-        let int = |v: usize| i32::try_from(v).map_err(|_| candle_core::Error::Msg(format!("blas linear: {v} exceeds i32")));
-        let (mi, ni, ki) = (int(m)?, int(n)?, int(k)?);
-        // SAFETY: as for sgemm; bf16 is 16 plain bits, the layout MKL's MKL_BF16 expects.
-        unsafe {
-            gemm(ROW_MAJOR, NO_TRANS, TRANS, mi, ni, ki, 1.0, x.as_ptr() as *const u16, ki, w.as_ptr() as *const u16, ki, 0.0, c.as_mut_ptr(), ni)
-        };
-        let mut out = vec![half::bf16::ZERO; m * n];
-        {
-            use rayon::prelude::*;
-            out.par_chunks_mut(1 << 16).zip(c.par_chunks(1 << 16)).for_each(|(o, c)| o.convert_from_f32_slice(c));
-        }
-        Ok((CpuStorage::BF16(out), Shape::from((m, n))))
+        Ok((out, Shape::from((m, n))))
     }
 }
 
@@ -215,6 +219,20 @@ mod tests {
         let err = (b.linear(&xt, &w)? - xt.matmul(&w.t()?)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
         assert!(err < 1e-3, "strided input: {err}");
         Ok(())
+    }
+
+    /// libgomp reads `OMP_WAIT_POLICY` only when it loads: that must happen inside
+    /// `Blas::load`, while the variable is set (it is removed afterwards).
+    #[test]
+    fn mkl_threading_layer_loads_while_the_wait_policy_is_set() {
+        if get().is_none() {
+            eprintln!("notice: VLA_SERVE_BLAS is unset or unloadable; the load order is not exercised");
+            return;
+        }
+        let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
+        if maps.contains("libmkl_rt") {
+            assert!(maps.contains("libgomp"), "MKL's GNU threading layer was not loaded by Blas::load");
+        }
     }
 
     #[test]

@@ -29,7 +29,7 @@ fn sizes(size: Size) -> Result<Sizes> {
         Size::Tiny => Sizes { vit: [32, 64, 3, 2], lm: [64, 128, 4, 4, 2], base_vocab: 256 },
         // Qwen2-0.5B's width, vocabulary and head layout on 8 layers; a 6-layer SigLIP.
         Size::Bench => Sizes { vit: [384, 1536, 6, 6], lm: [896, 4864, 8, 14, 2], base_vocab: 151_643 },
-        Size::Width7b => return Err(crate::Error::Config("size `7b-width` exists for llama, openvla-oft and cogact".into())),
+        Size::Width7b => return Err(super::width_7b_unsupported()),
     })
 }
 

@@ -29,6 +29,11 @@ pub enum Size {
     Width7b,
 }
 
+/// The error of a family that has no `7b-width` checkpoint.
+pub(crate) fn width_7b_unsupported() -> Error {
+    Error::Config("size `7b-width` exists for llama, openvla-oft and cogact only".into())
+}
+
 impl std::str::FromStr for Size {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
