@@ -114,15 +114,25 @@ async fn a_missing_statistics_file_fails_start_up_naming_it() {
         let http = reqwest::Client::new();
         let mut body = Value::Null;
         for _ in 0..200 {
-            let r = http.get(format!("{}/readyz", s.rest)).send().await.unwrap();
+            // With its only model broken the server exits 1 soon after: a refused or reset
+            // connection means it has, and its log must then name the file instead.
+            let Ok(r) = http.get(format!("{}/readyz", s.rest)).send().await else { break };
             assert_eq!(r.status(), 503);
-            body = r.json().await.unwrap();
+            body = r.json().await.unwrap_or(Value::Null);
             if body.to_string().contains("nope.yaml") {
                 break;
             }
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
-        assert!(body.to_string().contains("statistics") && body.to_string().contains("nope.yaml"), "{body}");
+        let mut seen = body.to_string();
+        for _ in 0..40 {
+            if seen.contains("nope.yaml") {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            seen = format!("{body} {}", s.log.lock().unwrap());
+        }
+        assert!(seen.contains("statistics") && seen.contains("nope.yaml"), "{seen}");
     })
     .await
 }
