@@ -2,6 +2,7 @@
 //! over the action positions of one sample.
 
 use candle_core::{DType, Tensor};
+use rayon::prelude::*;
 
 use crate::Result;
 
@@ -81,7 +82,9 @@ pub fn action_entropy(logits: &Tensor, top_k: usize) -> Result<f32> {
         return Ok(0.0);
     }
     let flat = logits.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-    let sum: f32 = flat.chunks(v).map(|r| normalized_topk_entropy(r, top_k)).sum();
+    // Rows in parallel, summed in row order: the same bits as a sequential loop.
+    let rows: Vec<f32> = flat.par_chunks(v).map(|r| normalized_topk_entropy(r, top_k)).collect();
+    let sum: f32 = rows.iter().sum();
     Ok((sum / n as f32).clamp(0.0, 1.0))
 }
 

@@ -58,7 +58,7 @@ impl GeluMlp {
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             if i > 0 {
-                x = x.gelu_erf()?;
+                x = crate::nn::fused::gelu_erf(&x)?;
             }
             x = layer.forward(&x)?;
         }

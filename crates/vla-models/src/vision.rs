@@ -345,7 +345,7 @@ impl Block {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let h = self.attn.forward(&self.norm1.forward(xs)?)?;
         let xs = (xs + scaled(h, &self.ls1)?)?;
-        let h = self.fc1.forward(&self.norm2.forward(&xs)?)?.gelu_erf()?;
+        let h = crate::nn::fused::gelu_erf(&self.fc1.forward(&self.norm2.forward(&xs)?)?)?;
         let h = self.fc2.forward(&h)?;
         Ok((xs + scaled(h, &self.ls2)?)?)
     }

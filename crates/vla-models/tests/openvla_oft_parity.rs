@@ -156,8 +156,9 @@ fn the_libero_gripper_transform_is_opt_in() -> Result<()> {
     let opts = OftOptions { libero_gripper: true, ..options(EntropyPositions::Placeholders) };
     let policy = OpenVlaOft::load(&root().join("tiny"), opts)?;
     let pred = policy.predict(&[(observation(o)?, request(off))])?;
+    // Only the gripper changes; the rest is the reference's to the parity tolerance.
     for (got, want) in pred[0].actions.iter().zip(&off.actions) {
-        ensure!(got[6] == libero_gripper(want[6]) && (got[0] - want[0]).abs() < 1e-6);
+        ensure!(got[6] == libero_gripper(want[6]) && (got[0] - want[0]).abs() <= 1e-4 * want[0].abs().max(1e-2), "gripper {} vs {} (raw), x {} vs {}", got[6], libero_gripper(want[6]), got[0], want[0]);
     }
     Ok(())
 }

@@ -157,6 +157,24 @@ pub(crate) fn torch_baseline(script: &str, dir: &Path, a: &BenchArgs, extra: &[S
     Ok(String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
 }
 
+/// The baseline timed again after our side, merged per config: `median_s` becomes the mean
+/// of the two runs' medians (`torch_before_s` / `torch_after_s` kept), so a drift of this
+/// VM's speed during the minutes between them biases neither side.
+pub(crate) fn bracket(before: Vec<Value>, after: &[Value]) -> Vec<Value> {
+    before
+        .into_iter()
+        .map(|mut r| {
+            let later = after.iter().find(|l| l["config"] == r["config"]).and_then(|l| l["median_s"].as_f64());
+            if let (Some(first), Some(second), Some(o)) = (r["median_s"].as_f64(), later, r.as_object_mut()) {
+                o.insert("torch_before_s".into(), json!(first));
+                o.insert("torch_after_s".into(), json!(second));
+                o.insert("median_s".into(), json!(((first + second) / 2.0 * 1e4).round() / 1e4));
+            }
+            r
+        })
+        .collect()
+}
+
 impl BenchArgs {
     fn dtype_name(&self) -> String {
         format!("{:?}", self.dtype).to_lowercase()
@@ -186,12 +204,20 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
 /// One result line: our median beside the torch one for the same configuration.
 pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: usize, torch: &[Value], extra: Value) {
     let round = |v: f64, p: f64| (v * p).round() / p;
-    let pt = torch.iter().find(|r| r["config"] == name).and_then(|r| r["median_s"].as_f64());
+    let row = torch.iter().find(|r| r["config"] == name);
+    let pt = row.and_then(|r| r["median_s"].as_f64());
     let mut rec = json!({
         "config": name, "dtype": a.dtype_name(), "threads": a.threads, "iters": a.iters,
         "injected_layers": injected, "median_s": round(med, 1e4), "overhead_vs_off": round(med / base - 1.0, 1e4),
         "torch_median_s": pt, "ratio_to_torch": pt.map(|p| round(med / p, 1e3)),
     });
+    if let (Some(obj), Some(r)) = (rec.as_object_mut(), row) {
+        for k in ["torch_before_s", "torch_after_s"] {
+            if let Some(v) = r.get(k) {
+                obj.insert(k.into(), v.clone());
+            }
+        }
+    }
     if let (Some(obj), Value::Object(more)) = (rec.as_object_mut(), extra) {
         obj.extend(more);
     }

@@ -1,5 +1,6 @@
 //! `vla-serve bench gemm`: GEMM throughput (`x [M, K] · wᵀ`, a Linear) of candle's kernel, the
-//! opt-in system BLAS and (with `--torch`) PyTorch, at a large probe shape that measures the
+//! opt-in system BLAS (plain, and with the weight packed once as the LM head is) and (with
+//! `--torch`) PyTorch, at a large probe shape that measures the
 //! cores' usable peak and at the shapes the policies run.
 
 use std::time::Instant;
@@ -83,6 +84,14 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
             Some(b) => Some(time(a, || b.linear(&x, &w))?),
             None => None,
         };
+        // The LM head's form (`nn::Head`): packed once where the BLAS can.
+        let packed_s = match blas.filter(|b| b.can_pack(dtype)) {
+            Some(b) => {
+                let p = b.pack(&w)?;
+                Some(time(a, || p.forward(&x))?)
+            }
+            None => None,
+        };
         let name = format!("{m}x{k}x{n}");
         let t = torch.iter().find(|r| r["config"] == name.as_str());
         println!(
@@ -91,6 +100,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
                 "config": name, "dtype": format!("{:?}", a.dtype).to_lowercase(), "threads": a.threads, "iters": a.iters,
                 "gflop": gflops(m, k, n, 1.0), "candle_s": candle_s, "candle_gflops": gflops(m, k, n, candle_s),
                 "blas_s": blas_s, "blas_gflops": blas_s.map(|s| gflops(m, k, n, s)),
+                "blas_packed_s": packed_s, "blas_packed_gflops": packed_s.map(|s| gflops(m, k, n, s)),
                 "torch_s": t.and_then(|r| r["median_s"].as_f64()), "torch_gflops": t.and_then(|r| r["gflops"].as_f64()),
             })
         );

@@ -57,7 +57,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         tracing::info!(dir = %dir.display(), "synthesizing the bench OpenVLA-OFT checkpoint");
         synth::openvla_oft::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
     }
-    let torch = if a.torch { torch_baseline("bench_oft_torch.py", &dir, a, &[])? } else { Vec::new() };
+    let baseline = || if a.torch { torch_baseline("bench_oft_torch.py", &dir, a, &[]) } else { Ok(Vec::new()) };
+    let before = baseline()?;
     let obs = observation()?;
     let rss_before = crate::bench::rss_mb("VmRSS");
     let t0 = Instant::now();
@@ -67,11 +68,11 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     policy.predict(&[(obs.clone(), PredictOptions::default())])?;
     let cold = t0.elapsed().as_secs_f64();
     let memory = crate::bench::memory_fields(&dir, a.dtype.dtype(), rss_before)?;
-    report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
     // After the cold start, so its buffers do not raise the peak RSS above.
     let probe = crate::bench_gemm::probe_gflops()?;
     let bandwidth = crate::bench_gemm::bandwidth_gbs()?;
-    let mut base = None;
+    let layers = policy.info().num_layers;
+    let mut rows = Vec::new();
     for (name, params) in a.configs() {
         let trace = params.is_some();
         let opts = PredictOptions { uaor: params, trace, ..PredictOptions::default() };
@@ -86,9 +87,14 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
             flops = vla_models::nn::matmul_flops() - f0;
             inj = pred.first().map(injected).unwrap_or(0);
         }
-        let med = median(times);
-        let (base_s, base_flops) = *base.get_or_insert((med, flops));
-        let mut extra = with_flops(json!({"layers": policy.info().num_layers}), flops, med, probe);
+        rows.push((name, median(times), inj, flops));
+    }
+    drop(policy);
+    let torch = crate::bench::bracket(before, &baseline()?);
+    report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
+    let (base_s, base_flops) = rows.first().map_or((0.0, 0), |r| (r.1, r.3));
+    for (name, med, inj, flops) in rows {
+        let mut extra = with_flops(json!({"layers": layers}), flops, med, probe);
         if name == "entropy" {
             extra = with_lens_bound(extra, med - base_s, flops.saturating_sub(base_flops), probe, bandwidth, &torch);
         }

@@ -319,10 +319,19 @@ impl Reader {
         let dev = &Device::Cpu;
         match (meta.dtype.as_str(), dtype) {
             // The checkpoints' usual case served in f32: convert in parallel, SIMD, one pass.
+            // Each worker reads a chunk into its own small buffer and widens it into place:
+            // no full-size bf16 staging copy to fault in and free.
             ("BF16", Some(DType::F32)) => {
-                let raw: Vec<half::bf16> = read_vec(file, meta.offset, n)?;
-                let mut out = vec![0f32; n];
-                out.par_chunks_mut(1 << 16).zip(raw.par_chunks(1 << 16)).for_each(|(o, r)| r.convert_to_f32_slice(o));
+                let mut out: Vec<f32> = zeroed(n);
+                out.par_chunks_mut(CHUNK).enumerate().try_for_each_init(
+                    || vec![half::bf16::ZERO; CHUNK],
+                    |raw, (i, o)| {
+                        let raw = &mut raw[..o.len()];
+                        read_at(file, meta.offset + (i * CHUNK * 2) as u64, raw)?;
+                        raw.convert_to_f32_slice(o);
+                        Ok::<_, candle_core::Error>(())
+                    },
+                )?;
                 Tensor::from_vec(out, shape, dev)
             }
             (stored, want) => {
@@ -345,8 +354,9 @@ impl Reader {
     }
 }
 
-/// Plain numeric element types whose little-endian bytes safetensors stores.
-trait Pod: Copy + Default {}
+/// Plain numeric element types whose little-endian bytes safetensors stores; all-zero bits
+/// are a valid value of each.
+trait Pod: Copy + Default + Send {}
 impl Pod for f32 {}
 impl Pod for f64 {}
 impl Pod for u8 {}
@@ -355,15 +365,59 @@ impl Pod for i64 {}
 impl Pod for half::bf16 {}
 impl Pod for half::f16 {}
 
-/// `n` elements read at `offset` into a fresh vector (one positioned read, no staging copy).
-fn read_vec<T: Pod>(file: &File, offset: u64, n: usize) -> candle_core::Result<Vec<T>> {
+/// Elements per parallel read (256 KiB of bf16).
+const CHUNK: usize = 1 << 17;
+
+/// A zero-filled vector whose pages are not touched yet (fresh, zeroed memory from the
+/// allocator), faulted in 2 MiB pages where the kernel's THP mode is `madvise`: a 3.4 GB
+/// model is otherwise 830 k page faults, a large part of its load time.
+fn zeroed<T: Pod>(n: usize) -> Vec<T> {
+    let Ok(layout) = std::alloc::Layout::array::<T>(n) else { return vec![T::default(); n] };
+    if layout.size() == 0 {
+        return Vec::new();
+    }
+    // SAFETY: a non-zero layout; the memory is zeroed, a valid `T` pattern (`Pod`), and it is
+    // handed to `Vec` with the global allocator and the layout `Vec<T>` uses for `n` elements.
+    let mut v = unsafe {
+        let p = std::alloc::alloc_zeroed(layout) as *mut T;
+        if p.is_null() {
+            std::alloc::handle_alloc_error(layout);
+        }
+        Vec::from_raw_parts(p, n, n)
+    };
+    advise_huge_pages(&mut v);
+    v
+}
+
+#[cfg(target_os = "linux")]
+fn advise_huge_pages<T>(v: &mut [T]) {
+    const HUGE: usize = 2 << 20;
+    let start = v.as_mut_ptr() as usize;
+    let (lo, hi) = ((start + HUGE - 1) & !(HUGE - 1), (start + std::mem::size_of_val(v)) & !(HUGE - 1));
+    if hi > lo {
+        // SAFETY: advice on whole pages inside this allocation; it changes no contents.
+        unsafe { libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE) };
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn advise_huge_pages<T>(_: &mut [T]) {}
+
+/// Fills `v` from the file at `offset` (one positioned read, no staging copy).
+fn read_at<T: Pod>(file: &File, offset: u64, v: &mut [T]) -> candle_core::Result<()> {
     #[cfg(target_endian = "big")]
     compile_error!("safetensors data is little-endian; this reader assumes a little-endian host");
-    let mut v = vec![T::default(); n];
     // SAFETY: `T` is a plain numeric type (every bit pattern valid), so its buffer may be
-    // viewed as `n · size_of::<T>()` bytes and filled from the file.
-    let bytes = unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut u8, std::mem::size_of_val(v.as_slice())) };
-    file.read_exact_at(bytes, offset).map_err(|e| candle_core::Error::Msg(format!("read of {} bytes at {offset}: {e}", bytes.len())))?;
+    // viewed as `size_of_val(v)` bytes and filled from the file.
+    let bytes = unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut u8, std::mem::size_of_val(v)) };
+    file.read_exact_at(bytes, offset).map_err(|e| candle_core::Error::Msg(format!("read of {} bytes at {offset}: {e}", bytes.len())))
+}
+
+/// `n` elements read at `offset` into a fresh vector, in parallel chunks.
+fn read_vec<T: Pod>(file: &File, offset: u64, n: usize) -> candle_core::Result<Vec<T>> {
+    let mut v: Vec<T> = zeroed(n);
+    let size = std::mem::size_of::<T>();
+    v.par_chunks_mut(CHUNK).enumerate().try_for_each(|(i, c)| read_at(file, offset + (i * CHUNK * size) as u64, c))?;
     Ok(v)
 }
 

@@ -27,6 +27,9 @@ impl RmsNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(y) = crate::nn::fused::rms_norm(x, &self.weight, self.eps, self.gemma)? {
+            return Ok(y);
+        }
         let dtype = x.dtype();
         let xf = x.to_dtype(DType::F32)?;
         let inv = (xf.sqr()?.mean_keepdim(D::Minus1)? + self.eps)?.sqrt()?.recip()?;
@@ -147,12 +150,18 @@ impl Mlp {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let gate = self.gate_proj.forward(x)?;
+        let up = self.up_proj.forward(x)?;
+        if self.act == Activation::Silu {
+            if let Some(h) = crate::nn::fused::silu_mul(&gate, &up)? {
+                return Ok(self.down_proj.forward(&h)?);
+            }
+        }
         let gate = match self.act {
             Activation::Silu => candle_nn::ops::silu(&gate)?,
             Activation::GeluTanh => gate.gelu()?,
-            Activation::GeluErf => gate.gelu_erf()?,
+            Activation::GeluErf => crate::nn::fused::gelu_erf(&gate)?,
         };
-        Ok(self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)?)
+        Ok(self.down_proj.forward(&(gate * up)?)?)
     }
 }
 

@@ -12,7 +12,9 @@ mod mask;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Embedding, VarBuilder};
-use crate::nn::Linear;
+use std::sync::Arc;
+
+use crate::nn::Head;
 use uaor::{Controller, Site};
 
 pub use config::{Activation, Arch, DecoderConfig};
@@ -22,11 +24,11 @@ pub use mask::{pad_batch, AttentionMask, KvCache, MaskKind};
 use crate::{Error, Result};
 
 /// Where the LM head's weights come from.
-pub enum LmHead<'a> {
+pub enum LmHead {
     /// Shares `embed_tokens.weight` (Qwen2-0.5B, Gemma).
     Tied,
     /// Its own `weight` under this builder (e.g. `language_model.lm_head`).
-    Separate(VarBuilder<'a>),
+    Separate(VarBuilder<'static>),
     /// No head (e.g. π0's action expert); UaOR cannot measure entropy on such a decoder.
     Absent,
 }
@@ -103,16 +105,29 @@ struct LayerCtx {
     real_rows: Vec<Option<Tensor>>,
 }
 
+/// The builder a separate LM head was read from.
+#[derive(Clone)]
+struct HeadSource(VarBuilder<'static>);
+
+impl std::fmt::Debug for HeadSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "HeadSource({})", self.0.prefix())
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Decoder {
     cfg: DecoderConfig,
     embed_tokens: Option<Embedding>,
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
-    lm_head: Option<Linear>,
+    lm_head: Option<Arc<Head>>,
+    /// Where a separate head was read, to read it again in another dtype for a lens copy
+    /// (the packed head keeps no plain weight to convert).
+    head_source: Option<HeadSource>,
     /// An opt-in lower-precision copy of the LM head for the logit lens only (the lens is
     /// bound by reading the head once per layer); `None` = the head itself.
-    lens_head: Option<Linear>,
+    lens_head: Option<Arc<Head>>,
     rotary: Rotary,
     dtype: DType,
     device: Device,
@@ -124,6 +139,12 @@ impl Decoder {
         cfg.validate()?;
         let (d, v) = (cfg.hidden_size, cfg.vocab_size);
         let needs_embed = matches!(lm_head, LmHead::Tied) || vb.contains_tensor("embed_tokens.weight");
+        // A separate head first: packing it needs the plain copy beside the packed one for a
+        // moment, which then stays below the peak of the loaded model.
+        let (separate, head_source) = match &lm_head {
+            LmHead::Separate(h) => (Some(Arc::new(Head::new(crate::nn::get(h, &[v, d], "weight")?)?)), Some(HeadSource(h.clone()))),
+            _ => (None, None),
+        };
         let embed_tokens = if needs_embed {
             Some(Embedding::new(crate::nn::get(&vb.pp("embed_tokens"), &[v, d], "weight")?, d))
         } else {
@@ -134,8 +155,8 @@ impl Decoder {
             .collect::<Result<Vec<_>>>()?;
         let norm = RmsNorm::new(d, cfg.rms_norm_eps, cfg.arch()?, vb.pp("norm"))?;
         let lm_head = match lm_head {
-            LmHead::Tied => embed_tokens.as_ref().map(|e| Linear::new(e.embeddings().clone(), None)),
-            LmHead::Separate(h) => Some(Linear::new(crate::nn::get(&h, &[v, d], "weight")?, None)),
+            LmHead::Tied => embed_tokens.as_ref().map(|e| Arc::new(Head::plain(e.embeddings().clone()))),
+            LmHead::Separate(_) => separate,
             LmHead::Absent => None,
         };
         Ok(Self {
@@ -144,6 +165,7 @@ impl Decoder {
             layers,
             norm,
             lm_head,
+            head_source,
             lens_head: None,
             rotary: Rotary::new(cfg.head_dim(), cfg.rope_theta()),
             dtype: vb.dtype(),
@@ -152,7 +174,7 @@ impl Decoder {
     }
 
     /// Loads an HF `*ForCausalLM` layout: `model.*` plus `lm_head.weight` unless tied.
-    pub fn load_causal_lm(cfg: &DecoderConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn load_causal_lm(cfg: &DecoderConfig, vb: VarBuilder<'static>) -> Result<Self> {
         let head = if cfg.tied_embeddings()? { LmHead::Tied } else { LmHead::Separate(vb.pp("lm_head")) };
         Self::new(cfg, vb.pp("model"), head)
     }
@@ -202,15 +224,24 @@ impl Decoder {
     /// the bytes it reads per layer): an approximation, opt-in; the model's own dtype turns it
     /// off. The logits that pick tokens keep the full head.
     pub fn set_lens_dtype(&mut self, dtype: DType) -> Result<()> {
-        let head = self.lm_head.as_ref().ok_or_else(|| Error::Config("this decoder has no lm_head for a lens copy".into()))?;
-        self.lens_head = if dtype == self.dtype { None } else { Some(Linear::new(head.weight().to_dtype(dtype)?, None)) };
+        if dtype == self.dtype {
+            self.lens_head = None;
+            return Ok(());
+        }
+        let (v, d) = (self.cfg.vocab_size, self.cfg.hidden_size);
+        let weight = match (&self.head_source, &self.embed_tokens) {
+            (Some(h), _) => crate::nn::get(&h.0.clone().set_dtype(dtype), &[v, d], "weight")?,
+            (None, Some(e)) if self.lm_head.is_some() => e.embeddings().to_dtype(dtype)?,
+            _ => return Err(Error::Config("this decoder has no lm_head for a lens copy".into())),
+        };
+        self.lens_head = Some(Arc::new(Head::new(weight)?));
         Ok(())
     }
 
     /// The lens' logits (f32 when the copy is in use).
     fn lens_logits(&self, normed: &Tensor) -> Result<Tensor> {
         match &self.lens_head {
-            Some(h) => Ok(h.forward(&normed.to_dtype(h.weight().dtype())?)?.to_dtype(DType::F32)?),
+            Some(h) => Ok(h.forward(&normed.to_dtype(h.dtype())?)?.to_dtype(DType::F32)?),
             None => self.logits(normed),
         }
     }

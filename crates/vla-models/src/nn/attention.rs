@@ -123,7 +123,7 @@ fn softmax_rows(x: &mut [f32], width: usize, mask: Option<&[f32]>) {
         let mut max = f32::NEG_INFINITY;
         // SAFETY: `row` holds `width` values.
         unsafe { f32::vec_reduce_max(row.as_ptr(), &mut max, width) };
-        row.iter_mut().for_each(|x| *x = (*x - max).exp());
+        super::simd::exp_shifted_inplace(row, max);
         let mut sum = 0f32;
         // SAFETY: as above.
         unsafe { f32::vec_reduce_sum(row.as_ptr(), &mut sum, width) };

@@ -3,6 +3,8 @@
 
 pub mod attention;
 pub mod blas;
+pub mod fused;
+pub mod simd;
 
 pub use attention::{attention, repeat_kv};
 
@@ -81,6 +83,51 @@ impl Module for Linear {
                 }
             }
             _ => self.inner.forward(x),
+        }
+    }
+}
+
+/// A large projection read a few rows at a time: the LM head, for UaOR's logit lens and
+/// next-token logits. With a system BLAS that can pack ([`blas`]), the weight is packed once
+/// and the plain copy dropped, since MKL would otherwise re-pack all of it on every call;
+/// otherwise a plain [`Linear`].
+#[derive(Debug)]
+pub enum Head {
+    Plain(Linear),
+    Packed(blas::PackedWeight),
+}
+
+impl Head {
+    /// Packs `weight` `[out, in]` when a loaded BLAS can (CPU, f32 or bf16).
+    pub fn new(weight: Tensor) -> candle_core::Result<Self> {
+        match blas::get() {
+            Some(b) if weight.device().is_cpu() && b.can_pack(weight.dtype()) => Ok(Self::Packed(b.pack(&weight)?)),
+            _ => Ok(Self::Plain(Linear::new(weight, None))),
+        }
+    }
+
+    /// Unpacked, whatever the BLAS (a head that shares the embedding matrix).
+    pub fn plain(weight: Tensor) -> Self {
+        Self::Plain(Linear::new(weight, None))
+    }
+
+    pub fn dtype(&self) -> DType {
+        match self {
+            Self::Plain(l) => l.weight().dtype(),
+            Self::Packed(p) => p.dtype(),
+        }
+    }
+}
+
+impl Module for Head {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Plain(l) => l.forward(x),
+            Self::Packed(p) => {
+                let (n, k) = p.dims();
+                count_matmul(x.elem_count() / k.max(1), n, k);
+                p.forward(x)
+            }
         }
     }
 }

@@ -136,7 +136,7 @@ impl EncoderLayer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = (x + self.attn.forward(&self.norm1.forward(x)?)?)?;
         let h = self.fc1.forward(&self.norm2.forward(&x)?)?;
-        let h = if self.tanh { h.gelu()? } else { h.gelu_erf()? };
+        let h = if self.tanh { h.gelu()? } else { crate::nn::fused::gelu_erf(&h)? };
         Ok((&x + self.fc2.forward(&h)?)?)
     }
 }

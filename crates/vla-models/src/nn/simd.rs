@@ -1,0 +1,191 @@
+//! Vectorizable `exp` for the softmax and SiLU loops. glibc's `expf` is scalar: at the bench
+//! size the attention softmax alone takes ~70 M of them per forward (7.6 % of samples). The
+//! kernel is Cephes' `expf` (range reduction by ln 2, degree-5 polynomial, ≤ 1 ulp over the
+//! normal range), branch-free so that the loops compile to AVX-512 / AVX2 where the CPU has
+//! them (detected at run time; the build targets baseline x86-64).
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// Above: +inf; below: 0 (results under 2⁻¹²⁵ flush to zero, so `2^(n-1)` stays normal).
+const HI: f32 = 88.722_83;
+const LO: f32 = -86.643_39;
+
+/// Adding it rounds a float in (-2²², 2²²) to an integer held in its low mantissa bits.
+const SHIFTER: f32 = 12_582_912.0;
+
+/// `e^x` to about 1 ulp; +inf above `HI`, 0 below `LO`, NaN for NaN. No float→int
+/// conversion (Rust's saturating `as` does not vectorize): `n` comes out of the shifter's bits.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let c = x.clamp(LO, HI);
+    let t = c * LOG2E + SHIFTER;
+    let n = t - SHIFTER;
+    let r = c - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    // 2^(n-1) · 2 for n in [-125, 128], so n = 128 stays finite.
+    let ni = t.to_bits().wrapping_sub(SHIFTER.to_bits()) as i32;
+    let y = y * f32::from_bits(((ni + 126) as u32) << 23) * 2.0;
+    if x > HI {
+        f32::INFINITY
+    } else if x < LO {
+        0.0
+    } else if x.is_nan() {
+        x
+    } else {
+        y
+    }
+}
+
+/// A function whose body (plain loops over [`exp`]) is compiled for AVX-512, AVX2 + FMA and
+/// baseline x86-64, and run in the best the CPU has. Rust never contracts `a * b + c` into
+/// an FMA, so the three give the same bits.
+macro_rules! multiversion {
+    ($name:ident($($arg:ident: $ty:ty),*) $body:block) => {
+        pub fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn v4($($arg: $ty),*) { body($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($arg: $ty),*) { body($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the feature the function was compiled for.
+                    return unsafe { v4($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: as above.
+                    return unsafe { v3($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+multiversion!(exp_shifted_inplace(xs: &mut [f32], shift: f32) {
+    for x in xs.iter_mut() {
+        *x = exp(*x - shift);
+    }
+});
+
+multiversion!(silu_mul(gate: &[f32], up: &[f32], out: &mut [f32]) {
+    for ((o, &g), &u) in out.iter_mut().zip(gate).zip(up) {
+        *o = g / (1.0 + exp(-g)) * u;
+    }
+});
+
+/// `erfc(z)` for `z ≥ 0`: Numerical Recipes' Chebyshev fit `t·exp(-z² + P(t))`, `t = 1/(1 + z/2)`,
+/// relative error < 1.2e-7 over the whole range, so the GELU's negative tail keeps its
+/// relative accuracy (no `1 + erf` cancellation).
+#[inline(always)]
+fn erfc_nonneg(z: f32) -> f32 {
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let mut p = 0.170_872_77_f32;
+    for c in [-0.822_152_23, 1.488_515_87, -1.135_203_98, 0.278_868_07, -0.186_288_06, 0.096_784_18, 0.374_091_96, 1.000_023_68] {
+        p = p * t + c;
+    }
+    t * exp(-z * z - 1.265_512_23 + t * p)
+}
+
+/// timm's / torch's exact GELU, `x · Φ(x) = x/2 · erfc(-x/√2)`.
+#[inline(always)]
+pub fn gelu_erf(x: f32) -> f32 {
+    let e = erfc_nonneg(x.abs() * std::f32::consts::FRAC_1_SQRT_2);
+    0.5 * x * if x >= 0.0 { 2.0 - e } else { e }
+}
+
+multiversion!(gelu_erf_inplace(xs: &mut [f32]) {
+    for x in xs.iter_mut() {
+        *x = gelu_erf(*x);
+    }
+});
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against f64's `exp` over the whole normal range and the edges.
+    #[test]
+    fn exp_is_within_two_ulp_of_the_exact_value() {
+        let mut worst = 0f64;
+        let mut x = -86.6f32;
+        while x < 88.5 {
+            let (got, want) = (exp(x) as f64, (x as f64).exp());
+            worst = worst.max(((got - want) / want).abs());
+            x += 0.001_37;
+        }
+        // 2 ulp of f32 is 2 · 2⁻²³ ≈ 2.4e-7 relative.
+        assert!(worst < 2.4e-7, "worst relative error {worst:e}");
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp(-100.0), 0.0);
+        assert_eq!(exp(f32::INFINITY), f32::INFINITY);
+        assert_eq!(exp(100.0), f32::INFINITY);
+        assert!(exp(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn vector_loops_match_the_scalar_kernel() {
+        let xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.173).collect();
+        let mut got = xs.clone();
+        exp_shifted_inplace(&mut got, 3.0);
+        for (g, x) in got.iter().zip(&xs) {
+            assert_eq!(g.to_bits(), exp(x - 3.0).to_bits(), "x = {x}");
+        }
+        let up: Vec<f32> = xs.iter().map(|x| x * 0.5 - 1.0).collect();
+        let mut out = vec![0f32; xs.len()];
+        silu_mul(&xs, &up, &mut out);
+        for ((o, g), u) in out.iter().zip(&xs).zip(&up) {
+            let want = (*g as f64 / (1.0 + (-*g as f64).exp())) * *u as f64;
+            assert!((*o as f64 - want).abs() <= 1e-6 * want.abs().max(1e-30) + 1e-37, "g = {g}: {o} vs {want}");
+        }
+    }
+
+    /// Against f64's `erfc`-free form `x/2 · (1 + erf(x/√2))` computed from a series in f64.
+    #[test]
+    fn gelu_erf_matches_an_f64_reference() {
+        // erf by its Taylor series (converges quickly for |y| ≤ 3), erfc by its continued
+        // fraction beyond, both in f64.
+        fn phi(x: f64) -> f64 {
+            let y = x / std::f64::consts::SQRT_2;
+            if y.abs() <= 3.0 {
+                let (mut term, mut sum, mut n) = (y, y, 0.0);
+                while term.abs() > 1e-18 {
+                    n += 1.0;
+                    term *= -y * y / n;
+                    sum += term / (2.0 * n + 1.0);
+                }
+                0.5 * (1.0 + 2.0 / std::f64::consts::PI.sqrt() * sum)
+            } else {
+                let z = y.abs();
+                let mut f = 0.0;
+                for k in (1..60).rev() {
+                    f = (k as f64 / 2.0) / (z + f);
+                }
+                let erfc = (-z * z).exp() / std::f64::consts::PI.sqrt() / (z + f);
+                if y > 0.0 { 1.0 - 0.5 * erfc } else { 0.5 * erfc }
+            }
+        }
+        let mut x = -12.0f32;
+        while x < 12.0 {
+            let (got, want) = (gelu_erf(x) as f64, x as f64 * phi(x as f64));
+            // f32's rounding of z² = x²/2 carries into exp(-z²): relative error grows as x².
+            let tol = 3e-7 * (1.0 + (x * x) as f64);
+            assert!((got - want).abs() <= tol * want.abs() + 1e-30, "x = {x}: {got:e} vs {want:e}");
+            x += 0.0071;
+        }
+        let mut v: Vec<f32> = (0..300).map(|i| i as f32 * 0.05 - 7.5).collect();
+        let want: Vec<u32> = v.iter().map(|&x| gelu_erf(x).to_bits()).collect();
+        gelu_erf_inplace(&mut v);
+        assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), want, "vector loop differs from the scalar kernel");
+    }
+}
