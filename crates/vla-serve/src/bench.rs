@@ -233,17 +233,21 @@ pub(crate) fn rss_mb(field: &str) -> f64 {
     kb.unwrap_or(0.0) / 1024.0
 }
 
-/// Peak RSS beside the weights' bytes in the served dtype (the ≤ 1.2× target of issue 9).
-pub(crate) fn memory_fields(dir: &Path, dtype: candle_core::DType, rss_before_mb: f64) -> anyhow::Result<Value> {
-    // The model safetensors (the loaders' own header parse); small side files are not counted.
+/// Peak RSS beside the weights' bytes in the served dtype (the ≤ 1.2× target of issue 9): the
+/// model safetensors (the loaders' own header parse) plus `side_files`, torch state dicts such
+/// as OpenVLA-OFT's action head (600 MB of f32 at the 7B width), read after the peak is taken.
+pub(crate) fn memory_fields(dir: &Path, side_files: &[PathBuf], dtype: candle_core::DType, rss_before_mb: f64) -> anyhow::Result<Value> {
+    let (peak, rss) = (rss_mb("VmHWM"), rss_mb("VmRSS"));
     let weights = vla_models::checkpoint::Weights::open(dir)?;
-    let elements: usize = weights.keys().filter_map(|k| weights.shape(k)).map(|s| s.iter().product::<usize>()).sum();
+    let mut elements: usize = weights.keys().filter_map(|k| weights.shape(k)).map(|s| s.iter().product::<usize>()).sum();
+    for f in side_files {
+        elements += vla_models::checkpoint::load_state_dict(f)?.values().map(|t| t.elem_count()).sum::<usize>();
+    }
     let weights_mb = elements as f64 * dtype.size_in_bytes() as f64 / (1 << 20) as f64;
-    let peak = rss_mb("VmHWM");
     let r = |v: f64| (v * 10.0).round() / 10.0;
     Ok(json!({
         "weights_mb": r(weights_mb), "rss_before_load_mb": r(rss_before_mb), "peak_rss_mb": r(peak),
-        "rss_after_mb": r(rss_mb("VmRSS")), "peak_over_weights": (peak / weights_mb * 1000.0).round() / 1000.0,
+        "rss_after_mb": r(rss), "peak_over_weights": (peak / weights_mb * 1000.0).round() / 1000.0,
         "peak_minus_baseline_over_weights": ((peak - rss_before_mb) / weights_mb * 1000.0).round() / 1000.0,
     }))
 }

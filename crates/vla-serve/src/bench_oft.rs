@@ -65,9 +65,15 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let mut policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), ..OftOptions::default() })?;
     apply_lens_dtype(a, &mut policy)?;
     let load_s = t0.elapsed().as_secs_f64();
+    let (rss_loaded, peak_loading) = (crate::bench::rss_mb("VmRSS"), crate::bench::rss_mb("VmHWM"));
     policy.predict(&[(obs.clone(), PredictOptions::default())])?;
     let cold = t0.elapsed().as_secs_f64();
-    let memory = crate::bench::memory_fields(&dir, a.dtype.dtype(), rss_before)?;
+    let heads: Vec<_> = ["action_head", "proprio_projector"].iter().filter_map(|s| vla_models::checkpoint::find_oft_head(&dir, s).ok()).map(|h| h.path).collect();
+    let mut memory = crate::bench::memory_fields(&dir, &heads, a.dtype.dtype(), rss_before)?;
+    if let Some(m) = memory.as_object_mut() {
+        m.insert("rss_after_load_mb".into(), json!(rss_loaded.round()));
+        m.insert("peak_during_load_mb".into(), json!(peak_loading.round()));
+    }
     // After the cold start, so its buffers do not raise the peak RSS above.
     let probe = crate::bench_gemm::probe_gflops()?;
     let bandwidth = crate::bench_gemm::bandwidth_gbs()?;

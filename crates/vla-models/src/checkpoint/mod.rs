@@ -29,4 +29,4 @@ pub use torch::{
     find_oft_head, find_single_file, load_state_dict, read_nested_state_dict, strip_prefix,
     HeadFile, TorchArchive, TorchTensorInfo,
 };
-pub use weights::{get_checked, Weights, INDEX_FILE, SINGLE_FILE};
+pub use weights::{convert, get_checked, Weights, INDEX_FILE, SINGLE_FILE};

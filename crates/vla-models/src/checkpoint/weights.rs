@@ -354,6 +354,18 @@ impl Reader {
     }
 }
 
+/// `t` in `dtype`; bf16 → f32 (the checkpoints' usual case) widened in parallel SIMD chunks
+/// into huge pages, where candle's `to_dtype` is one scalar pass.
+pub fn convert(t: Tensor, dtype: DType) -> candle_core::Result<Tensor> {
+    if !(t.dtype() == DType::BF16 && dtype == DType::F32 && t.device().is_cpu()) {
+        return t.to_dtype(dtype);
+    }
+    let src = t.flatten_all()?.to_vec1::<half::bf16>()?;
+    let mut out: Vec<f32> = zeroed(src.len());
+    out.par_chunks_mut(CHUNK).zip(src.par_chunks(CHUNK)).for_each(|(o, r)| r.convert_to_f32_slice(o));
+    Tensor::from_vec(out, t.shape(), t.device())
+}
+
 /// Plain numeric element types whose little-endian bytes safetensors stores; all-zero bits
 /// are a valid value of each.
 trait Pod: Copy + Default + Send {}

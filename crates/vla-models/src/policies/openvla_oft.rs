@@ -175,7 +175,8 @@ impl OpenVlaOft {
     /// A head file (`.pt` or `.safetensors`, `module.` stripped) as a var builder.
     fn head_vb(dir: &Path, stem: &str, dtype: DType, dev: &Device) -> Result<VarBuilder<'static>> {
         let file = find_oft_head(dir, stem)?;
-        Ok(VarBuilder::from_tensors(load_state_dict(&file.path)?, dtype, dev))
+        let tensors = load_state_dict(&file.path)?.into_iter().map(|(k, t)| Ok((k, crate::checkpoint::convert(t, dtype)?))).collect::<Result<_>>()?;
+        Ok(VarBuilder::from_tensors(tensors, dtype, dev))
     }
 
     fn make_info(
