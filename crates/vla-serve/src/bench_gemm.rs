@@ -31,13 +31,32 @@ fn time_n(warmup: usize, iters: usize, f: impl Fn() -> candle_core::Result<Tenso
     Ok(median(times))
 }
 
-/// GFLOP/s of our f32 Linear (the BLAS when active) at the probe shape, median of 10: the
-/// peak the policy benches divide their achieved rate by.
+/// Our f32 Linear (the BLAS when active) at the probe shape: the cores' usable peak that the
+/// policy benches divide their achieved rate by.
+pub(crate) struct Probe {
+    x: Tensor,
+    lin: vla_models::nn::Linear,
+}
+
+impl Probe {
+    pub(crate) fn new() -> anyhow::Result<Self> {
+        let (m, k, n) = SHAPES[0];
+        let (x, w) = (Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?, Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?);
+        Ok(Self { x, lin: vla_models::nn::Linear::new(w, None) })
+    }
+
+    /// GFLOP/s of one call.
+    pub(crate) fn once(&self) -> anyhow::Result<f64> {
+        let (m, k, n) = SHAPES[0];
+        Ok(gflops(m, k, n, time_n(0, 1, || self.lin.forward(&self.x))?))
+    }
+}
+
+/// The probe's median GFLOP/s over 10 calls (after 2).
 pub(crate) fn probe_gflops() -> anyhow::Result<f64> {
     let (m, k, n) = SHAPES[0];
-    let (x, w) = (Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?, Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?);
-    let lin = vla_models::nn::Linear::new(w, None);
-    Ok(gflops(m, k, n, time_n(2, 10, || lin.forward(&x))?))
+    let p = Probe::new()?;
+    Ok(gflops(m, k, n, time_n(2, 10, || p.lin.forward(&p.x))?))
 }
 
 /// Read bandwidth (GB/s) of both cores summing a 512 MiB buffer, best of 5: what bounds a

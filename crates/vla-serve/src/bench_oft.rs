@@ -75,26 +75,31 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         m.insert("peak_during_load_mb".into(), json!(peak_loading.round()));
     }
     // After the cold start, so its buffers do not raise the peak RSS above.
-    let probe = crate::bench_gemm::probe_gflops()?;
+    let probe = crate::bench_gemm::Probe::new()?;
     let bandwidth = crate::bench_gemm::bandwidth_gbs()?;
     let layers = policy.info().num_layers;
-    let mut rows = Vec::new();
-    for (name, params) in a.configs() {
-        let trace = params.is_some();
-        let opts = PredictOptions { uaor: params, trace, ..PredictOptions::default() };
-        let mut times = Vec::new();
-        let (mut inj, mut flops) = (0, 0);
-        for i in 0..a.warmup + a.iters {
+    // Interleaved rounds (probe, off, entropy, all, probe, ...), so that a drift of this VM's
+    // speed moves every config's median and the probe alike, and overheads stay comparable.
+    let configs: Vec<_> = a.configs().into_iter().map(|(name, params)| (name, PredictOptions { trace: params.is_some(), uaor: params, ..PredictOptions::default() })).collect();
+    let mut times = vec![Vec::new(); configs.len()];
+    let (mut inj, mut flops, mut rates) = (vec![0; configs.len()], vec![0; configs.len()], Vec::new());
+    for round in 0..a.warmup + a.iters {
+        let rate = probe.once()?;
+        for (c, (_, opts)) in configs.iter().enumerate() {
             let (t, f0) = (Instant::now(), vla_models::nn::matmul_flops());
             let pred = policy.predict(&[(obs.clone(), opts.clone())])?;
-            if i >= a.warmup {
-                times.push(t.elapsed().as_secs_f64());
+            if round >= a.warmup {
+                times[c].push(t.elapsed().as_secs_f64());
             }
-            flops = vla_models::nn::matmul_flops() - f0;
-            inj = pred.first().map(injected).unwrap_or(0);
+            flops[c] = vla_models::nn::matmul_flops() - f0;
+            inj[c] = pred.first().map(injected).unwrap_or(0);
         }
-        rows.push((name, median(times), inj, flops));
+        if round >= a.warmup {
+            rates.push(rate);
+        }
     }
+    let probe = median(rates);
+    let rows: Vec<_> = configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c])).collect();
     drop(policy);
     let torch = crate::bench::bracket(before, &baseline()?);
     report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
