@@ -185,7 +185,7 @@ impl Gemm {
 struct XwT(&'static Blas);
 
 /// The dense slice a contiguous layout covers.
-fn dense<'a, T>(data: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
+pub(crate) fn dense<'a, T>(data: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
     let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("blas linear: contiguous inputs only".into()))?;
     Ok(&data[start..end])
 }

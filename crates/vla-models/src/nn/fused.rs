@@ -8,6 +8,8 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use half::bf16;
 use rayon::prelude::*;
 
+use super::blas::dense as slice;
+
 /// Rows per parallel task.
 const ROWS: usize = 16;
 
@@ -26,11 +28,6 @@ pub fn rms_norm(x: &Tensor, w: &Tensor, eps: f64, weight_in_f32: bool) -> candle
 struct RmsNorm {
     eps: f32,
     weight_in_f32: bool,
-}
-
-fn slice<'a, T>(s: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
-    let (a, b) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op: contiguous inputs only".into()))?;
-    Ok(&s[a..b])
 }
 
 /// `1 / sqrt(mean(x²) + eps)` of one row, summed in f32 in order (as candle's mean).
@@ -116,7 +113,7 @@ impl CustomOp2 for SiluMul {
             (CpuStorage::F32(g), CpuStorage::F32(u)) => {
                 let (g, u) = (slice(g, l1)?, slice(u, l2)?);
                 let mut out = vec![0f32; g.len()];
-                out.par_chunks_mut(SPAN).zip(g.par_chunks(SPAN).zip(u.par_chunks(SPAN))).for_each(|(o, (g, u))| silu_mul_f32(g, u, o));
+                out.par_chunks_mut(SPAN).zip(g.par_chunks(SPAN).zip(u.par_chunks(SPAN))).for_each(|(o, (g, u))| super::simd::silu_mul(g, u, o));
                 CpuStorage::F32(out)
             }
             (CpuStorage::BF16(g), CpuStorage::BF16(u)) => {
@@ -140,9 +137,6 @@ fn silu(x: f32) -> f32 {
     x / (1.0 + super::simd::exp(-x))
 }
 
-fn silu_mul_f32(g: &[f32], u: &[f32], o: &mut [f32]) {
-    super::simd::silu_mul(g, u, o)
-}
 
 /// timm's exact GELU in one vectorized pass on CPU f32 tensors; candle's `gelu_erf` (a
 /// scalar `erf` per element) elsewhere.
@@ -159,6 +153,10 @@ pub fn gelu_erf(x: &Tensor) -> candle_core::Result<Tensor> {
 mod tests {
     use super::*;
     use candle_core::{Device, D};
+
+    /// Two bf16 ulps (2 · 2⁻⁷) of the largest value: the fused and op-by-op forms may round one
+    /// product to neighbouring bf16 values.
+    const BF16_TOL: f32 = 1.6e-2;
 
     fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
         let (a, b) = (a.to_dtype(DType::F32).unwrap(), b.to_dtype(DType::F32).unwrap());
@@ -192,9 +190,9 @@ mod tests {
         let (xb, wb) = (x.to_dtype(DType::BF16)?, w.to_dtype(DType::BF16)?);
         let got = rms_norm(&xb, &wb, 1e-6, false)?.expect("bf16 CPU is fused");
         assert_eq!(got.dtype(), DType::BF16);
-        assert!(max_rel(&got, &reference_rms(&xb, &wb, 1e-6, false)) < 8e-3);
+        assert!(max_rel(&got, &reference_rms(&xb, &wb, 1e-6, false)) < BF16_TOL);
         let got = rms_norm(&xb, &w, 1e-6, true)?.expect("bf16 with an f32 weight is fused");
-        assert!(max_rel(&got, &reference_rms(&xb, &w, 1e-6, true)) < 8e-3);
+        assert!(max_rel(&got, &reference_rms(&xb, &w, 1e-6, true)) < BF16_TOL);
         // A weight of the wrong width is an error, an unsupported dtype the op-by-op path.
         assert!(rms_norm(&x, &Tensor::ones(128, DType::F32, &dev)?, 1e-6, false).is_err());
         assert!(rms_norm(&x.to_dtype(DType::F16)?, &w.to_dtype(DType::F16)?, 1e-6, false)?.is_none());
@@ -210,7 +208,7 @@ mod tests {
         assert!(max_rel(&silu_mul(&g, &u)?.expect("fused"), &want) < 1e-6);
         let (gb, ub) = (g.to_dtype(DType::BF16)?, u.to_dtype(DType::BF16)?);
         let want = (candle_nn::ops::silu(&g)?.to_dtype(DType::BF16)? * &ub)?;
-        assert!(max_rel(&silu_mul(&gb, &ub)?.expect("fused"), &want) < 8e-3);
+        assert!(max_rel(&silu_mul(&gb, &ub)?.expect("fused"), &want) < BF16_TOL);
         assert!(silu_mul(&g, &u.narrow(2, 0, 66)?)?.is_none(), "mismatched shapes take the op-by-op path");
         assert!(max_rel(&gelu_erf(&g)?, &g.gelu_erf()?) < 1e-6);
         assert_eq!(gelu_erf(&g)?.dims(), g.dims());
