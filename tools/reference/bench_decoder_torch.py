@@ -5,6 +5,7 @@
     python3 tools/reference/bench_decoder_torch.py --dtype bf16 --iters 5
     python3 tools/reference/bench_decoder_torch.py --lens both           # also the author's full-sequence lens
     python3 tools/reference/bench_decoder_torch.py --checkpoint DIR      # any Llama-shaped HF checkpoint
+    python3 tools/reference/bench_decoder_torch.py --device cuda:0       # on a GPU (timers wait for it)
 
 Model: LlamaForCausalLM-shaped, 8 layers, d 1024, 8 heads / 8 kv heads, MLP 2752, vocab 32064 (seeded
 random weights; ~335 MB in bf16, ~670 MB in f32 -- never written into the repo). Workload: one sequence of
@@ -25,6 +26,7 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_device import setup_device  # noqa: E402
 from uaor_ref import RefDecoder, UaorConfig, additive_mask, block_ids_for  # noqa: E402
 
 import transformers  # noqa: E402
@@ -78,7 +80,9 @@ def main():
         help="actions: project only the N_a action rows; full: project all N rows then select (author's code)",
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda:N: where the model and every tensor live")
     args = ap.parse_args()
+    device, sync = setup_device(args.device)
 
     torch.set_num_threads(args.threads)
     ckpt = args.checkpoint or args.out
@@ -86,15 +90,16 @@ def main():
         build_checkpoint(ckpt, args.save_dtype, args.seed)
     dtype = DTYPES[args.dtype]
     model = LlamaForCausalLM.from_pretrained(ckpt, dtype=dtype, attn_implementation="eager").eval()
+    model.to(device)  # before RefDecoder, which keeps the RoPE inv_freq buffer
     ref = RefDecoder(model)
     cfg = model.config
 
     N = args.n
     g = torch.Generator().manual_seed(args.seed + 1)
-    ids = torch.randint(0, cfg.vocab_size, (1, N), generator=g)
+    ids = torch.randint(0, cfg.vocab_size, (1, N), generator=g).to(device)  # drawn on the CPU: the same ids
     with torch.no_grad():
         x = model.model.embed_tokens(ids).to(dtype)
-    mask = additive_mask(block_ids_for("bidirectional", 1, N), [N], dtype=dtype)
+    mask = additive_mask(block_ids_for("bidirectional", 1, N, device=device), [N], dtype=dtype)
     actions = [list(range(N - args.n_actions - 1, N - 1))]
     mems = [x[0, 1 : 1 + args.n_memory].clone()]
 
@@ -113,8 +118,10 @@ def main():
         times = []
         out = None
         for i in range(args.warmup + args.iters):
+            sync()
             t0 = time.perf_counter()
             out = ref.forward(x, mask, [N], uaor=ucfg, action_positions=actions, memories=mems, lens_mode=lm)
+            sync()
             dt = time.perf_counter() - t0
             if i >= args.warmup:
                 times.append(dt)
@@ -126,6 +133,7 @@ def main():
             "lens": lm if ucfg is not None else None,
             "dtype": args.dtype,
             "threads": args.threads,
+            "device": str(device),
             "n": N,
             "n_actions": args.n_actions,
             "n_memory": args.n_memory,

@@ -4,9 +4,12 @@
     vla-serve synth openvla-oft --size bench --out /tmp/oft-bench
     python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --dtype f32 --iters 3 --warmup 1
     python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --dtype bf16 --iters 3 --warmup 1
+    python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --device cuda:0   # on a GPU
 
 `vla-serve bench oft --torch` runs it as a child process with --checkpoint/--dtype/--threads/--iters/--warmup/
---gamma and parses the JSON lines on stdout (everything else goes to stderr).
+--gamma/--device and parses the JSON lines on stdout (everything else goes to stderr). With `--device cuda:N`
+the modules and every tensor of the forward live on that GPU (the uint8 images are uploaded, then normalized
+there), and every timer read waits for the GPU; `load_s` then includes the CUDA context start-up.
 
 Workload (the same observation as crates/vla-serve/src/bench_oft.rs): 2 uint8 224x224 images from the same
 seeded LCG (so the pixels are identical to the Rust benchmark's), the 8-D proprio
@@ -48,6 +51,7 @@ import transformers  # noqa: E402,F401  (imported up front so load_s excludes im
 import timm  # noqa: E402,F401
 from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast  # noqa: E402,F401
 
+from bench_device import setup_device  # noqa: E402
 from openvla_oft_ref import OpenVLAOFTRef, unnormalize_actions  # noqa: E402
 from uaor_ref import UaorConfig, additive_mask, block_ids_for  # noqa: E402
 
@@ -74,14 +78,21 @@ def lcg_images(seed: int, n: int = 2, size: int = 224) -> list[np.ndarray]:
     return out
 
 
+def _no_sync():
+    pass
+
+
 @torch.no_grad()
-def staged_forward(ref: OpenVLAOFTRef, obs: dict, uaor: UaorConfig | None, lens_mode: str):
-    """`OpenVLAOFTRef.predict` split into timed stages (the same calls, in the same order)."""
+def staged_forward(ref: OpenVLAOFTRef, obs: dict, uaor: UaorConfig | None, lens_mode: str, sync=_no_sync):
+    """`OpenVLAOFTRef.predict` split into timed stages (the same calls, in the same order). `sync()` runs
+    before each timer read (waits for the GPU; nothing on the CPU)."""
+    sync()
     t0 = time.perf_counter()
     inp = ref.build_inputs(obs["images"], obs["proprio"], obs["instruction"])
     x, L = inp["inputs_embeds"], inp["L"]
+    sync()
     t1 = time.perf_counter()
-    mask = additive_mask(block_ids_for("bidirectional", 1, L), [L], dtype=x.dtype)
+    mask = additive_mask(block_ids_for("bidirectional", 1, L, device=x.device), [L], dtype=x.dtype)
     e0, e1 = inp["entropy_positions"]
     m0, m1 = inp["memory_rows"]
     out = ref.dec.forward(
@@ -93,10 +104,12 @@ def staged_forward(ref: OpenVLAOFTRef, obs: dict, uaor: UaorConfig | None, lens_
         memories=[x[0, m0:m1].clone()],
         lens_mode=lens_mode,
     )
+    sync()
     t2 = time.perf_counter()
     h0, h1 = inp["head_positions"]
     na = ref.action_head.predict_action(out.final[:, h0:h1])[0].float().cpu().numpy()
     actions = unnormalize_actions(na, ref.action_stats)
+    sync()
     t3 = time.perf_counter()
     res = {
         "L": L,
@@ -128,7 +141,9 @@ def main():
     ap.add_argument("--instruction", default=DEFAULT_INSTRUCTION)
     ap.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated subset of {CONFIGS}")
     ap.add_argument("--seed", type=int, default=7, help="LCG seed of the images (7 = the Rust benchmark's)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda:N: where the modules and every tensor live")
     args = ap.parse_args()
+    device, sync = setup_device(args.device)
     configs = [c for c in args.configs.split(",") if c]
     assert all(c in CONFIGS for c in configs), configs
     assert args.iters >= 1 and args.warmup >= 0
@@ -136,14 +151,16 @@ def main():
     torch.set_num_threads(args.threads)
     dtype = DTYPES[args.dtype]
     obs = {"images": lcg_images(args.seed), "proprio": DEFAULT_PROPRIO, "instruction": args.instruction}
-    common = {"dtype": args.dtype, "threads": args.threads}
+    common = {"dtype": args.dtype, "threads": args.threads, "device": str(device)}
     all_finite = True
 
     # --- cold start: load + first forward (UaOR off)
     t0 = time.perf_counter()
-    ref = OpenVLAOFTRef(args.checkpoint, dtype=dtype)
+    ref = OpenVLAOFTRef(args.checkpoint, dtype=dtype, device=device)
+    sync()
     load_s = time.perf_counter() - t0
     first = ref.predict(obs["images"], obs["proprio"], obs["instruction"])
+    sync()
     cold_s = time.perf_counter() - t0
     ok = finite(first)
     all_finite &= ok
@@ -179,7 +196,7 @@ def main():
         want = ref.predict(obs["images"], obs["proprio"], obs["instruction"], uaor=ucfg, lens_mode=lens)
         times, stages, res = [], [], None
         for i in range(max(args.warmup - 1, 0) + args.iters):
-            res, dt, st = staged_forward(ref, obs, ucfg, lens)
+            res, dt, st = staged_forward(ref, obs, ucfg, lens, sync)
             ok = finite(res)
             all_finite &= ok
             if not ok:

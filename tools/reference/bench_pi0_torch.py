@@ -6,7 +6,8 @@
 Same workload as the Rust bench: base + left-wrist 224 px images (right wrist masked) drawn from the
 same 64-bit LCG, an 8-dim state, 10 Euler steps from fixed noise. Prints one JSON line per UaOR
 configuration (off / entropy at --gamma / all) with the medians of the prefix pass, the per-step
-expert cost and the total. Weights are held in f32 (the reference computes in f32 only).
+expert cost and the total. Weights are held in f32 (the reference computes in f32 only). `--device cuda:N`
+holds them and runs every tensor on that GPU; each timer read then waits for the GPU.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch
 from PIL import Image
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_device import setup_device  # noqa: E402
 from cogact_ref import SeededNormal  # noqa: E402
 from pi0_ref import Pi0Ref  # noqa: E402
 from uaor_ref import UaorConfig  # noqa: E402
@@ -51,25 +53,30 @@ def main():
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--gamma", type=float, default=0.8)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda:N")
     a = ap.parse_args()
+    device, sync = setup_device(a.device)
     if a.dtype != "f32":
         print(f"note: the reference computes in f32 (asked {a.dtype})", file=sys.stderr)
     torch.set_num_threads(a.threads)
-    ref = Pi0Ref(a.checkpoint)
+    ref = Pi0Ref(a.checkpoint, device=device)
     imgs = images()
     prompt = "put both the alphabet soup and the tomato sauce in the basket"
     state = ref.normalize_state([0.1, -0.2, 0.05, 0.3, 0.0, -0.1, 0.02, -0.02])
-    noise = torch.from_numpy(SeededNormal(0).normal(ref.H * ref.A).reshape(ref.H, ref.A))
+    noise = torch.from_numpy(SeededNormal(0).normal(ref.H * ref.A).reshape(ref.H, ref.A)).to(device)
     configs = [("off", None), ("entropy", UaorConfig(gamma=a.gamma, alpha=0.05)), ("all", UaorConfig(trigger="all", alpha=0.05))]
     for name, cfg in configs:
         pre_t, step_t, tot_t = [], [], []
         injected = 0
         for i in range(a.warmup + a.iters):
+            sync()
             t0 = time.perf_counter()
             pre = ref.prefix(imgs, prompt, cfg)
+            sync()
             t1 = time.perf_counter()
             x = ref.sample(pre, state, noise, STEPS)
             ref.unnormalize(x)
+            sync()
             t2 = time.perf_counter()
             if i >= a.warmup:
                 pre_t.append(t1 - t0)
@@ -78,7 +85,7 @@ def main():
             injected = sum(pre["injected"]) if cfg else 0
         print(json.dumps({"config": name, "median_s": statistics.median(tot_t), "prefix_s": statistics.median(pre_t),
                           "step_s": statistics.median(step_t), "injected_layers": injected, "threads": a.threads,
-                          "entropy": pre["entropy"]}), flush=True)
+                          "entropy": pre["entropy"], "device": str(device)}), flush=True)
 
 
 if __name__ == "__main__":

@@ -169,12 +169,13 @@ def unnormalize_actions(normalized: np.ndarray, stats: dict) -> np.ndarray:
     return np.where(mask, 0.5 * (x + 1) * (high - low + 1e-8) + low, x)
 
 
-def pixel_values(images_u8) -> torch.Tensor:
-    """uint8 HWC RGB images (already 224x224) -> [1, 6N, H, W] f32: per image [DINOv2 (3) | SigLIP (3)]."""
+def pixel_values(images_u8, device=None) -> torch.Tensor:
+    """uint8 HWC RGB images (already 224x224) -> [1, 6N, H, W] f32: per image [DINOv2 (3) | SigLIP (3)].
+    `device` (None = the CPU): where the uint8 images are moved and normalized."""
     chans = []
     for img in images_u8:
         img = np.array(img, dtype=np.uint8, copy=True)  # writable, C-contiguous HWC
-        chans += [normalize_u8(img, DINO_MEAN, DINO_STD), normalize_u8(img, SIGLIP_MEAN, SIGLIP_STD)]
+        chans += [normalize_u8(img, DINO_MEAN, DINO_STD, device), normalize_u8(img, SIGLIP_MEAN, SIGLIP_STD, device)]
     return torch.cat(chans, dim=0)[None].contiguous()
 
 
@@ -262,14 +263,19 @@ class OpenVLAOFTRef:
         num_images: int = 2,
         attn: str = "eager",
         dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
     ):
         """`dtype` is the compute dtype: the weights (whatever their stored dtype, e.g. bf16) are assigned to
         modules built without random init, then cast to `dtype`. Proprio normalization and un-normalization stay
-        in float64 / numpy as upstream; the head's output is read back as f32."""
+        in float64 / numpy as upstream; the head's output is read back as f32.
+
+        `device`: where the modules (after the cast) and every tensor of the forward live (the uint8 images are
+        moved there, then normalized); results come back through `.cpu()`."""
         from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
 
         self.dir = ckpt_dir
         self.dtype = dtype
+        self.device = torch.device(device)
         with open(os.path.join(ckpt_dir, "config.json")) as f:
             self.config = cfg = json.load(f)
         assert cfg["model_type"] == "openvla", cfg["model_type"]
@@ -304,6 +310,7 @@ class OpenVLAOFTRef:
             vsd = OrderedDict((k.replace(".scale_factor", ".gamma"), v) for k, v in sub_state(sd, prefix).items())
             vit = load_module(lambda: build_timm(mid, args), vsd, dtype)
             assert_materialized(vit)
+            vit.to(self.device)
             for blk in vit.blocks:  # Prismatic: exact erf GELU (timm_override_act_layers null)
                 act = blk.mlp.act
                 assert isinstance(act, nn.GELU) and act.approximate == "none" or overrides[i] is not None, act
@@ -323,6 +330,7 @@ class OpenVLAOFTRef:
         # f32 from it, then casts, as HF does)
         self.llm.model.rotary_emb = type(self.llm.model.rotary_emb)(config=lcfg)
         assert_materialized(self.llm)
+        self.llm.to(self.device)  # before RefDecoder, which keeps the (moved) inv_freq buffer
         self.dec = RefDecoder(self.llm)
         assert self.dec.inv_freq.dtype == torch.float32
         self.d = lcfg.hidden_size
@@ -331,7 +339,7 @@ class OpenVLAOFTRef:
         p = sub_state(sd, "projector.")
         self.projector = load_module(
             lambda: FusedProjector(self.vision_dim, self.d, hidden=p["fc1.weight"].shape[0]), p, dtype
-        )
+        ).to(self.device)
         used = {k for k in sd if k.startswith(("vision_backbone.", "language_model.", "projector."))}
         assert used == set(sd), set(sd) - used
 
@@ -340,12 +348,14 @@ class OpenVLAOFTRef:
         assert ah_path is not None, f"no action_head--*_checkpoint.{{pt,safetensors}} in {ckpt_dir}"
         ah = load_pt_state_dict(ah_path)
         ah_hidden = ah["model.fc1.weight"].shape[0]
-        self.action_head = load_module(lambda: L1RegressionActionHead(self.d, ah_hidden), ah, dtype)
+        self.action_head = load_module(lambda: L1RegressionActionHead(self.d, ah_hidden), ah, dtype).to(self.device)
         pp_path = find_head_file(ckpt_dir, "proprio_projector")
         self.proprio_projector = None
         if pp_path is not None:
             pp = load_pt_state_dict(pp_path)
-            self.proprio_projector = load_module(lambda: ProprioProjector(self.d, pp["fc1.weight"].shape[1]), pp, dtype)
+            self.proprio_projector = load_module(
+                lambda: ProprioProjector(self.d, pp["fc1.weight"].shape[1]), pp, dtype
+            ).to(self.device)
 
         # --- tokenizer: ids looked up, never hard-coded
         self.tokenizer = PreTrainedTokenizerFast(tokenizer_file=os.path.join(ckpt_dir, "tokenizer.json"))
@@ -394,18 +404,18 @@ class OpenVLAOFTRef:
     @torch.no_grad()
     def build_inputs(self, images, proprio, instruction: str) -> dict:
         assert len(images) == self.num_images
-        pix = pixel_values(images)  # f32
+        pix = pixel_values(images, None if self.device.type == "cpu" else self.device)  # f32
         feats, per = self.vision_features(pix.to(self.dtype))
         obs_tokens = self.projector(feats)  # [1, N*256, d]
         proprio_norm = None
         if self.proprio_projector is not None:
             proprio_norm = normalize_proprio(proprio, self.proprio_stats)
-            pt = torch.tensor(proprio_norm, dtype=torch.float32).reshape(1, -1).to(self.dtype)
+            pt = torch.tensor(proprio_norm, dtype=torch.float32).reshape(1, -1).to(self.device, self.dtype)
             obs_tokens = torch.cat([obs_tokens, self.proprio_projector(pt)[:, None, :]], dim=1)
         ids = self.prompt_ids(instruction)
         P = len(ids)
         seq_ids = ids + [PLACEHOLDER_ID] * NUM_ACTION_TOKENS + [self.eos_id]
-        emb = self.llm.model.embed_tokens(torch.tensor([seq_ids]))
+        emb = self.llm.model.embed_tokens(torch.tensor([seq_ids], device=self.device))
         emb[:, P: P + NUM_ACTION_TOKENS] = 0.0  # placeholders: exact zeros
         x = torch.cat([emb[:, :1], obs_tokens, emb[:, 1:]], dim=1).contiguous()
         geo = self.geometry(P)
@@ -437,7 +447,7 @@ class OpenVLAOFTRef:
         inp = self.build_inputs(images, proprio, instruction)
         x, L = inp["inputs_embeds"], inp["L"]
         kind = "causal" if causal else "bidirectional"  # causal only to show that it is wrong
-        mask = additive_mask(block_ids_for(kind, 1, L), [L], dtype=x.dtype)
+        mask = additive_mask(block_ids_for(kind, 1, L, device=x.device), [L], dtype=x.dtype)
         e0, e1 = inp["entropy_positions"]
         m0, m1 = inp["memory_rows"]
         out = self.dec.forward(

@@ -65,7 +65,7 @@ def resize_with_pad(img: Image.Image, size: int) -> Image.Image:
 
 def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     """[B] f32 -> [B, dim] f32: sin then cos of 2*pi*t/period, periods 4e-3 * 1000^linspace(0,1), in f64."""
-    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64)
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
     period = 4e-3 * (4.0 / 4e-3) ** fraction
     scale = 1.0 / period * 2 * math.pi
     x = scale[None, :] * t[:, None]
@@ -81,10 +81,11 @@ def rms(x: torch.Tensor, w: torch.Tensor, eps: float) -> torch.Tensor:
 class Gemma:
     """One tower's layers from a flat state dict (prefix `p`)."""
 
-    def __init__(self, sd: dict, p: str, v: dict, eps: float, theta: float):
+    def __init__(self, sd: dict, p: str, v: dict, eps: float, theta: float, device="cpu"):
         self.sd, self.p, self.v, self.eps = sd, p, v, eps
         hd = v["head_dim"]
-        self.inv_freq = 1.0 / (theta ** (torch.arange(0, hd, 2, dtype=torch.int64).float() / hd))
+        # computed on the CPU, then moved (the same values on every device)
+        self.inv_freq = (1.0 / (theta ** (torch.arange(0, hd, 2, dtype=torch.int64).float() / hd))).to(device)
 
     def w(self, name):
         return self.sd[self.p + name]
@@ -134,22 +135,26 @@ def allowed_2d(pad: torch.Tensor, att: torch.Tensor) -> torch.Tensor:
 
 
 class Pi0Ref:
-    def __init__(self, ckpt: str, overrides: dict | None = None):
+    def __init__(self, ckpt: str, overrides: dict | None = None, device: str | torch.device = "cpu"):
+        """`device`: where the weights, the vision tower and every tensor of the forward live (f32 always);
+        the actions come back through `.cpu()`."""
+        self.device = torch.device(device)
         self.cfg = json.load(open(os.path.join(ckpt, "config.json")))
         sd = {k: v.float() for k, v in load_file(os.path.join(ckpt, "model.safetensors")).items()}
         if any(k.startswith("model." + ROOT) for k in sd):  # LeRobot layout
             sd = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
+        sd = {k: v.to(self.device) for k, v in sd.items()}  # a no-op on the CPU
         if LM + "embed_tokens.weight" not in sd:  # the converter keeps the tied matrix as lm_head
             sd[LM + "embed_tokens.weight"] = sd[ROOT + "paligemma.lm_head.weight"]
         for k, v in (overrides or {}).items():
-            sd[k] = v
+            sd[k] = v.to(self.device) if torch.is_tensor(v) else v
         self.sd = sd
         c = self.cfg
         variants = {**OFFICIAL, **c.get("variants", {})}
         self.vl, self.ve = variants[c.get("paligemma_variant", "gemma_2b")], variants[c.get("action_expert_variant", "gemma_300m")]
         eps, theta = c.get("rms_norm_eps", 1e-6), c.get("rope_theta", 10000.0)
-        self.lm = Gemma(sd, LM, self.vl, eps, theta)
-        self.ex = Gemma(sd, EXPERT, self.ve, eps, theta)
+        self.lm = Gemma(sd, LM, self.vl, eps, theta, self.device)
+        self.ex = Gemma(sd, EXPERT, self.ve, eps, theta, self.device)
         self.A, self.H = c.get("action_dim", 32), c.get("action_horizon", 50)
         self.max_len = c.get("max_token_len", 48)
         vc = SiglipVisionConfig(**c["vision_config"], vision_use_head=False)
@@ -157,7 +162,7 @@ class Pi0Ref:
         vm = getattr(tower, "vision_model", tower)
         missing, unexpected = vm.load_state_dict({k[len(VISION):]: v for k, v in sd.items() if k.startswith(VISION)}, strict=False)
         assert not missing and not unexpected, (missing, unexpected)
-        self.tower = tower.eval()
+        self.tower = tower.to(self.device).eval()
         self.image_size, self.patches = vc.image_size, (vc.image_size // vc.patch_size) ** 2
         self.tok = Tokenizer.from_file(os.path.join(ckpt, "tokenizer.json"))
         asset = c["asset_id"]
@@ -180,18 +185,19 @@ class Pi0Ref:
 
     def pixels(self, img: Image.Image) -> torch.Tensor:
         arr = np.asarray(resize_with_pad(img.convert("RGB"), self.image_size)).astype(np.float32) / 255.0 * 2.0 - 1.0
-        return torch.from_numpy(arr).permute(2, 0, 1)[None]
+        return torch.from_numpy(arr).permute(2, 0, 1)[None].to(self.device)
 
     def normalize_state(self, state) -> torch.Tensor:
         s = np.asarray(state, dtype=np.float32)
         z = (s - self.state_mean[: len(s)]) / (self.state_std[: len(s)] + 1e-6)
-        return torch.from_numpy(np.pad(z, (0, self.A - len(s))).astype(np.float32))
+        return torch.from_numpy(np.pad(z, (0, self.A - len(s))).astype(np.float32)).to(self.device)
 
     # ----------------------------------------------------------------------------------- prefix
 
     @torch.no_grad()
     def prefix(self, images: list, prompt: str, uaor: UaorConfig | None = None):
         d = self.vl["width"]
+        dev = self.device
         cams, pad = [], []
         for k in range(len(CAMERAS)):
             if k < len(images):
@@ -199,15 +205,15 @@ class Pi0Ref:
                 cams.append(feats @ self.sd[PROJ + "weight"].T + self.sd[PROJ + "bias"])
                 pad += [True] * self.patches
             else:  # masked camera: its tokens are never attended to (zero image upstream)
-                cams.append(torch.zeros(self.patches, d))
+                cams.append(torch.zeros(self.patches, d, device=dev))
                 pad += [False] * self.patches
         ids, n_text = self.tokenize(prompt)
-        text = self.sd[LM + "embed_tokens.weight"][torch.tensor(ids)] * math.sqrt(d)
+        text = self.sd[LM + "embed_tokens.weight"][torch.tensor(ids, device=dev)] * math.sqrt(d)
         pad += [j < n_text for j in range(len(ids))]
         x = torch.cat(cams + [text], 0)
-        pad = torch.tensor(pad)
+        pad = torch.tensor(pad, device=dev)
         pos = torch.cumsum(pad.long(), 0) - 1
-        allowed = allowed_2d(pad, torch.zeros(len(pad), dtype=torch.long))
+        allowed = allowed_2d(pad, torch.zeros(len(pad), dtype=torch.long, device=dev))
         memory = torch.cat(cams[: len(images)], 0)
         action_pos = len(CAMERAS) * self.patches + n_text - 1
         real = pad.nonzero()[:, 0]
@@ -253,8 +259,8 @@ class Pi0Ref:
         pad = pre["pad"]
         P, S = len(pad), 1 + self.H
         y = self.embed_suffix(state, x_t, t)
-        pos = int(pad.sum()) + torch.arange(S)
-        suffix_att = torch.tensor([1, 1] + [0] * (self.H - 1))
+        pos = int(pad.sum()) + torch.arange(S, device=pad.device)
+        suffix_att = torch.tensor([1, 1] + [0] * (self.H - 1), device=pad.device)
         c = torch.cumsum(suffix_att, 0)
         allowed = torch.cat([pad[None, :].expand(S, P), c[None, :] <= c[:, None]], 1)
         for l in range(self.ve["depth"]):
@@ -280,13 +286,14 @@ class Pi0Ref:
                 feats = self.tower(pixel_values=self.pixels(images[k])).last_hidden_state[0]
                 x.append(feats @ self.sd[PROJ + "weight"].T + self.sd[PROJ + "bias"])
             else:
-                x.append(torch.zeros(self.patches, d))
-        x.append(self.sd[LM + "embed_tokens.weight"][torch.tensor(pre["ids"])] * math.sqrt(d))
+                x.append(torch.zeros(self.patches, d, device=self.device))
+        x.append(self.sd[LM + "embed_tokens.weight"][torch.tensor(pre["ids"], device=self.device)] * math.sqrt(d))
         x = torch.cat(x, 0)
         y = self.embed_suffix(state, x_t, t)
         P, S = x.shape[0], y.shape[0]
-        pad = torch.cat([pad_p, torch.ones(S, dtype=torch.bool)])
-        att = torch.cat([torch.zeros(P, dtype=torch.long), torch.tensor([1, 1] + [0] * (self.H - 1))])
+        dev = self.device
+        pad = torch.cat([pad_p, torch.ones(S, dtype=torch.bool, device=dev)])
+        att = torch.cat([torch.zeros(P, dtype=torch.long, device=dev), torch.tensor([1, 1] + [0] * (self.H - 1), device=dev)])
         allowed = allowed_2d(pad, att)
         pos = torch.cumsum(pad.long(), 0) - 1
         for l in range(self.vl["depth"]):
@@ -305,8 +312,8 @@ class Pi0Ref:
 
     @torch.no_grad()
     def sample(self, pre, state, noise, steps):
-        dt = torch.tensor(-1.0 / steps, dtype=torch.float32)
-        t = torch.tensor(1.0, dtype=torch.float32)
+        dt = torch.tensor(-1.0 / steps, dtype=torch.float32, device=noise.device)
+        t = torch.tensor(1.0, dtype=torch.float32, device=noise.device)
         x = noise
         while t >= -dt / 2:
             x = x + dt * self.velocity(pre, state, x, t)
@@ -314,7 +321,7 @@ class Pi0Ref:
         return x
 
     def unnormalize(self, x: torch.Tensor) -> np.ndarray:
-        a = x.numpy()
+        a = x.cpu().numpy()
         mean = np.pad(self.act_mean, (0, self.A - len(self.act_mean)), constant_values=0.0)
         std = np.pad(self.act_std, (0, self.A - len(self.act_std)), constant_values=1.0)
         return (a * (std + 1e-6) + mean)[:, : self.out_dim]
@@ -322,7 +329,7 @@ class Pi0Ref:
     def predict(self, images, prompt, state, noise=None, seed=None, steps=10, uaor=None):
         if noise is None:
             noise = SeededNormal(seed).normal(self.H * self.A).reshape(self.H, self.A)
-        noise = torch.from_numpy(np.asarray(noise, dtype=np.float32))
+        noise = torch.from_numpy(np.asarray(noise, dtype=np.float32)).to(self.device)
         pre = self.prefix(images, prompt, uaor)
         x = self.sample(pre, self.normalize_state(state), noise, steps)
         return dict(pre=pre, normalized=x, actions=self.unnormalize(x), noise=noise)

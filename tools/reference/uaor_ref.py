@@ -8,6 +8,10 @@ It reuses the HF modules' weights and their norm / MLP modules, but implements a
 additive mask, softmax in f32, o_proj), so every UaOR hook point is explicit.
 
 Nothing here depends on the fixtures; `bench_decoder_torch.py` reuses it at a larger size.
+
+Device: everything follows the model's device (`model.to(device)` before `RefDecoder(model)`, since it keeps the
+RoPE `inv_freq` buffer) and the inputs' device (`block_ids_for(..., device=...)` for the masks). On the CPU
+(the fixtures' case) the tensors and the order of the operations are the same as without these arguments.
 """
 
 from __future__ import annotations
@@ -29,26 +33,28 @@ def allowed_matrix(block_ids: torch.Tensor, valid_len: list[int]) -> torch.Tenso
     q = block_ids[:, :, None]
     k = block_ids[:, None, :]
     allowed = k <= q
-    key_valid = torch.arange(S)[None, :] < torch.tensor(valid_len)[:, None]  # [B, S]
+    dev = block_ids.device
+    key_valid = torch.arange(S, device=dev)[None, :] < torch.tensor(valid_len, device=dev)[:, None]  # [B, S]
     return allowed & key_valid[:, None, :]
 
 
 def additive_mask(block_ids: torch.Tensor, valid_len: list[int], dtype=torch.float32) -> torch.Tensor:
     """[B, 1, S, S] additive mask: 0 where allowed, finfo(dtype).min elsewhere (HF's convention)."""
     allowed = allowed_matrix(block_ids, valid_len)
-    m = torch.zeros(allowed.shape, dtype=dtype)
+    m = torch.zeros(allowed.shape, dtype=dtype, device=allowed.device)
     m.masked_fill_(~allowed, torch.finfo(dtype).min)
     return m[:, None, :, :]
 
 
-def block_ids_for(kind: str, B: int, S: int, blocks: list[int] | None = None) -> torch.Tensor:
+def block_ids_for(kind: str, B: int, S: int, blocks: list[int] | None = None, device=None) -> torch.Tensor:
+    """`device` None = the CPU (the fixtures); the masks built from these ids follow their device."""
     if kind == "causal":
-        return torch.arange(S).repeat(B, 1)
+        return torch.arange(S, device=device).repeat(B, 1)
     if kind == "bidirectional":
-        return torch.zeros(B, S, dtype=torch.long)
+        return torch.zeros(B, S, dtype=torch.long, device=device)
     if kind == "block":
         assert blocks is not None and len(blocks) == S
-        return torch.tensor(blocks, dtype=torch.long).repeat(B, 1)
+        return torch.tensor(blocks, dtype=torch.long, device=device).repeat(B, 1)
     raise ValueError(kind)
 
 
@@ -104,7 +110,7 @@ def rotate_half(x: torch.Tensor) -> torch.Tensor:
 
 def rope_cos_sin(inv_freq: torch.Tensor, S: int, dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """cos/sin [S, head_dim], computed in f32 then cast (as HF does). Positions 0..S-1."""
-    pos = torch.arange(S, dtype=torch.float32)
+    pos = torch.arange(S, dtype=torch.float32, device=inv_freq.device)
     freqs = pos[:, None] * inv_freq.float()[None, :]
     emb = torch.cat((freqs, freqs), dim=-1)
     return emb.cos().to(dtype), emb.sin().to(dtype)
@@ -195,7 +201,7 @@ class RefDecoder:
         if lens_mode == "full":  # author's way: project every position, then select
             z_all = self.lens(h)
         for b, pos in enumerate(action_positions):
-            idx = torch.as_tensor(pos, dtype=torch.long)
+            idx = torch.as_tensor(pos, dtype=torch.long, device=h.device)
             z = z_all[b, idx] if lens_mode == "full" else self.lens(h[b, idx])
             out.append(entropy_of_logits(z, top_k).mean())
         return torch.stack(out)
@@ -219,7 +225,7 @@ class RefDecoder:
         cos, sin = rope_cos_sin(self.inv_freq, S, inputs_embeds.dtype)
         h = inputs_embeds
         hidden = []
-        entropy = torch.zeros(B, L, dtype=torch.float32) if uaor is not None else None
+        entropy = torch.zeros(B, L, dtype=torch.float32, device=inputs_embeds.device) if uaor is not None else None
         marks = [[False] * L for _ in range(B)]
         latched = [False] * B
         if uaor is not None:
@@ -270,7 +276,7 @@ class RefDecoder:
         out = ForwardOut(final=final, hidden=hidden)
         if uaor is not None:
             out.entropy = entropy
-            out.injected = torch.tensor(marks, dtype=torch.bool)
+            out.injected = torch.tensor(marks, dtype=torch.bool)  # bookkeeping: on the CPU whatever the device
         if want_logits:
             out.logits = m.lm_head(final)
         return out

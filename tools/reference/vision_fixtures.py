@@ -87,10 +87,14 @@ def prismatic_readout(model):
     return lambda x: fwd(x)[0]
 
 
-def normalize(rgb8, mean, std):
+def normalize(rgb8, mean, std, device=None):
     # torchvision ToTensor + Normalize in f32: /255, then (x - mean) / std per channel.
-    x = torch.from_numpy(rgb8).permute(2, 0, 1).float().div(255)
-    return (x - torch.tensor(mean)[:, None, None]) / torch.tensor(std)[:, None, None]
+    # `device` (None = the CPU): the uint8 image is moved there first and normalized there.
+    x = torch.from_numpy(rgb8)
+    if device is not None:
+        x = x.to(device)
+    x = x.permute(2, 0, 1).float().div(255)
+    return (x - torch.tensor(mean, device=x.device)[:, None, None]) / torch.tensor(std, device=x.device)[:, None, None]
 
 
 def main():

@@ -9,17 +9,26 @@ use crate::{Error, Result};
 /// Guards the magnitude ratio against an all-zero retrieval.
 const RESCALE_EPS: f64 = 1e-6;
 
+/// `a [m, k] · bᵀ` for `b [n, k]` (a Linear's product): the host's fastest GEMM, so that the
+/// retrieval runs on the same kernels as the model (a system BLAS where one is loaded).
+pub type MatMulT<'a> = &'a dyn Fn(&Tensor, &Tensor) -> candle_core::Result<Tensor>;
+
+/// candle's own `a · bᵀ`.
+pub fn candle_matmul_t(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    a.matmul(&b.t()?)
+}
+
 /// Features retrieved from memory `O` `[N_o, d]` for queries `x` `[S, d]`: `phi(x O^T) O`,
 /// or the mean of `O` at every position.
-pub fn retrieve(x: &Tensor, memory: &Tensor, params: &Params) -> Result<Tensor> {
+pub fn retrieve(x: &Tensor, memory: &Tensor, params: &Params, matmul_t: MatMulT) -> Result<Tensor> {
     match params.extractor {
         Extractor::Retrieval => {
-            let scores = x.matmul(&memory.t()?)?;
+            let scores = matmul_t(x, memory)?;
             let scores = match params.phi {
                 Phi::Identity => scores,
                 Phi::Silu => candle_core::Tensor::silu(&scores)?,
             };
-            Ok(scores.matmul(memory)?)
+            Ok(matmul_t(&scores, &memory.t()?)?)
         }
         Extractor::MeanPool => {
             let mean = memory.mean_keepdim(0)?;
@@ -35,14 +44,13 @@ fn mean_abs(t: &Tensor) -> Result<f64> {
 /// `(1 - alpha) f + alpha c g` for one sample `[S, d]`, with `g` retrieved for `x` and `c`
 /// matching the mean magnitudes over the sample's real rows: `real` holds their indices
 /// (u32), `None` when every row is real. Padding must not change a request's answer.
-pub fn reinject(
-    x: &Tensor,
-    f: &Tensor,
-    memory: &Tensor,
-    real: Option<&Tensor>,
-    params: &Params,
-) -> Result<Tensor> {
-    let g = retrieve(x, memory, params)?;
+pub fn reinject(x: &Tensor, f: &Tensor, memory: &Tensor, real: Option<&Tensor>, params: &Params) -> Result<Tensor> {
+    reinject_with(x, f, memory, real, params, &candle_matmul_t)
+}
+
+/// [`reinject`] with the retrieval's two products through `matmul_t`.
+pub fn reinject_with(x: &Tensor, f: &Tensor, memory: &Tensor, real: Option<&Tensor>, params: &Params, matmul_t: MatMulT) -> Result<Tensor> {
+    let g = retrieve(x, memory, params, matmul_t)?;
     let scale = if params.rescale {
         let rows = |t: &Tensor| match real {
             Some(idx) => t.index_select(idx, 0),
@@ -135,15 +143,35 @@ mod tests {
     }
 
     #[test]
+    fn both_retrieval_products_go_through_the_hook() -> Result<()> {
+        let x = t(&[1.0, 0.0, 0.5, -1.0], 2);
+        let f = t(&[2.0, -4.0, 1.0, 3.0], 2);
+        let o = t(&[1.0, 2.0, 3.0, 4.0, -1.0, 0.5], 3);
+        let calls = std::cell::Cell::new(Vec::new());
+        let hook = |a: &Tensor, b: &Tensor| {
+            let mut seen = calls.take();
+            seen.push((a.dims().to_vec(), b.dims().to_vec()));
+            calls.set(seen);
+            candle_matmul_t(a, b)
+        };
+        let p = Params { alpha: 0.5, ..Params::default() };
+        let hooked = reinject_with(&x, &f, &o, None, &p, &hook)?;
+        // x·Oᵀ ([2,2]·[3,2]ᵀ), then scores·O as scores·(Oᵀ)ᵀ ([2,3]·[2,3]ᵀ).
+        assert_eq!(calls.take(), vec![(vec![2, 2], vec![3, 2]), (vec![2, 3], vec![2, 3])]);
+        assert_eq!(hooked.to_vec2::<f32>()?, reinject(&x, &f, &o, None, &p)?.to_vec2::<f32>()?);
+        Ok(())
+    }
+
+    #[test]
     fn silu_and_mean_pool() -> Result<()> {
         let x = t(&[1.0, 0.0], 1);
         let o = t(&[1.0, 2.0, 3.0, 4.0], 2);
         let silu = Params { phi: Phi::Silu, ..Params::default() };
-        let g = retrieve(&x, &o, &silu)?.to_vec2::<f32>()?;
+        let g = retrieve(&x, &o, &silu, &candle_matmul_t)?.to_vec2::<f32>()?;
         let s = |v: f32| v / (1.0 + (-v).exp());
         assert!((g[0][0] - (s(1.0) * 1.0 + s(3.0) * 3.0)).abs() < 1e-5);
         let pool = Params { extractor: Extractor::MeanPool, ..Params::default() };
-        assert_eq!(retrieve(&x, &o, &pool)?.to_vec2::<f32>()?, vec![vec![2.0, 3.0]]);
+        assert_eq!(retrieve(&x, &o, &pool, &candle_matmul_t)?.to_vec2::<f32>()?, vec![vec![2.0, 3.0]]);
         Ok(())
     }
 

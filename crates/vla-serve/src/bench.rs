@@ -59,6 +59,10 @@ pub struct BenchArgs {
     pub(crate) torch: bool,
     #[arg(long, default_value_t = 2)]
     pub(crate) threads: usize,
+    /// `cpu` or `cuda[:N]` (a `--features cuda` build); the PyTorch baseline runs on the same
+    /// device, and timings wait for the device to finish.
+    #[arg(long, default_value = "cpu")]
+    pub(crate) device: String,
     /// Opt-in approximation: UaOR's lens through an LM-head copy in this dtype (policy benches).
     #[arg(long, value_enum)]
     pub(crate) lens_dtype: Option<DtypeArg>,
@@ -108,7 +112,8 @@ struct Workload {
 }
 
 fn workload(dir: &Path, a: &BenchArgs) -> anyhow::Result<Workload> {
-    let decoder = Decoder::from_hf_dir(dir, a.dtype.dtype(), &Device::Cpu)?;
+    let device = a.device()?;
+    let decoder = Decoder::from_hf_dir(dir, a.dtype.dtype(), &device)?;
     let vocab = decoder.config().vocab_size as u64;
     let mut state = 1u64;
     let ids: Vec<u32> = (0..a.n)
@@ -117,7 +122,7 @@ fn workload(dir: &Path, a: &BenchArgs) -> anyhow::Result<Workload> {
             ((state >> 33) % vocab) as u32
         })
         .collect();
-    let embeds = decoder.embed(&Tensor::new(ids.as_slice(), &Device::Cpu)?)?.unsqueeze(0)?;
+    let embeds = decoder.embed(&Tensor::new(ids.as_slice(), &device)?)?.unsqueeze(0)?;
     let memory = embeds.get(0)?.narrow(0, 1, a.n_memory)?;
     let positions = (a.n - a.n_actions - 1..a.n - 1).collect();
     Ok(Workload { decoder, embeds, samples: vec![UaorSample { memory: Some(memory), action_positions: positions }] })
@@ -133,7 +138,8 @@ fn time_config(w: &Workload, params: Option<Params>, a: &BenchArgs) -> anyhow::R
         let mut c = Controller::new(w.decoder.num_layers(), vec![req])?;
         let t0 = Instant::now();
         let out = w.decoder.forward(DecoderInput::new(&w.embeds, &mask).with_uaor(Uaor { controller: &mut c, samples: &w.samples }))?;
-        out.hidden.flatten_all()?.get(0)?.to_scalar::<f32>().ok();
+        w.decoder.device().synchronize()?;
+        drop(out);
         let dt = t0.elapsed().as_secs_f64();
         if i >= a.warmup {
             times.push(dt);
@@ -150,6 +156,7 @@ pub(crate) fn torch_baseline(script: &str, dir: &Path, a: &BenchArgs, extra: &[S
         .arg(&script)
         .args(["--checkpoint", &dir.display().to_string(), "--dtype", &a.dtype_name(), "--threads", &a.threads.to_string()])
         .args(["--iters", &a.iters.to_string(), "--warmup", &a.warmup.to_string(), "--gamma", &a.gamma.to_string()])
+        .args(["--device", &a.torch_device()?])
         .args(extra)
         .output()
         .context("running python3 (torch baseline)")?;
@@ -176,6 +183,18 @@ pub(crate) fn bracket(before: Vec<Value>, after: &[Value]) -> Vec<Value> {
 }
 
 impl BenchArgs {
+    pub(crate) fn device(&self) -> anyhow::Result<Device> {
+        crate::loader::device_of(&self.device)
+    }
+
+    /// `--device` in PyTorch's spelling.
+    fn torch_device(&self) -> anyhow::Result<String> {
+        Ok(match crate::config::parse_device(&self.device).map_err(anyhow::Error::msg)? {
+            crate::config::DeviceName::Cpu => "cpu".into(),
+            crate::config::DeviceName::Cuda(i) => format!("cuda:{i}"),
+        })
+    }
+
     fn dtype_name(&self) -> String {
         format!("{:?}", self.dtype).to_lowercase()
     }
@@ -276,7 +295,7 @@ fn bench_decoder(a: BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_decoder_torch.py", &dir, &a, &extra)? } else { Vec::new() };
     let cfg = w.decoder.config();
     let shape = json!({"n": a.n, "layers": w.decoder.num_layers(), "hidden": cfg.hidden_size, "vocab": cfg.vocab_size});
-    let probe = crate::bench_gemm::probe_gflops()?;
+    let probe = crate::bench_gemm::probe_gflops(w.decoder.device())?;
     let mut base = None;
     for (name, params) in a.configs() {
         let f0 = vla_models::nn::matmul_flops();

@@ -22,7 +22,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         tracing::info!(dir = %dir.display(), "synthesizing the bench CogACT checkpoint");
         synth::cogact::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
     }
-    let policy = CogAct::load(&dir, CogactOptions { dtype: a.dtype.dtype(), ..CogactOptions::default() })?;
+    let policy = CogAct::load(&dir, CogactOptions { dtype: a.dtype.dtype(), device: a.device()?, ..CogactOptions::default() })?;
     let obs = Observation { images: noise_images(7, &[224])?, proprio: None, instruction: "pick coke can".into() };
     let cfg = policy.decoder().config();
     let shape = json!({"layers": cfg.num_hidden_layers, "hidden": cfg.hidden_size, "vocab": cfg.vocab_size, "dit_depth": policy.dit().config().depth});

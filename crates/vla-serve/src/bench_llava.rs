@@ -20,7 +20,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         tracing::info!(dir = %dir.display(), "synthesizing the bench LLaVA-VLA checkpoint");
         synth::llava_vla::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
     }
-    let mut policy = LlavaVla::load(&dir, LlavaOptions { dtype: a.dtype.dtype(), ..LlavaOptions::default() })?;
+    let mut policy = LlavaVla::load(&dir, LlavaOptions { dtype: a.dtype.dtype(), device: a.device()?, ..LlavaOptions::default() })?;
     apply_lens_dtype(a, &mut policy)?;
     let robot_obs = vec![0.1, -0.2, 0.5, 3.0, -0.1, 1.5, 0.07, -1.2, 0.8, 0.3, -2.0, 0.1, 1.7, 0.4, 1.0];
     let obs = Observation { images: noise_images(7, &[200, 84])?, proprio: Some(robot_obs), instruction: "open the drawer".into() };

@@ -62,7 +62,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let obs = observation()?;
     let rss_before = crate::bench::rss_mb("VmRSS");
     let t0 = Instant::now();
-    let mut policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), ..OftOptions::default() })?;
+    let mut policy = OpenVlaOft::load(&dir, OftOptions { dtype: a.dtype.dtype(), device: a.device()?, ..OftOptions::default() })?;
     apply_lens_dtype(a, &mut policy)?;
     let load_s = t0.elapsed().as_secs_f64();
     let (rss_loaded, peak_loading) = (crate::bench::rss_mb("VmRSS"), crate::bench::rss_mb("VmHWM"));
@@ -75,8 +75,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         m.insert("peak_during_load_mb".into(), json!(peak_loading.round()));
     }
     // After the cold start, so its buffers do not raise the peak RSS above.
-    let probe = crate::bench_gemm::Probe::new()?;
-    let bandwidth = crate::bench_gemm::bandwidth_gbs()?;
+    let probe = crate::bench_gemm::Probe::new(&a.device()?)?;
+    let bandwidth = crate::bench_gemm::bandwidth_gbs(&a.device()?)?;
     let layers = policy.info().num_layers;
     // Interleaved rounds (probe, off, entropy, all, probe, ...), so that a drift of this VM's
     // speed moves every config's median and the probe alike, and overheads stay comparable.

@@ -33,7 +33,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_pi0_torch.py", &dir, a, &[])? } else { Vec::new() };
     let obs = observation()?;
     let t0 = Instant::now();
-    let policy = Pi0::load(&dir, Pi0Options { dtype: a.dtype.dtype(), ..Pi0Options::default() })?;
+    let policy = Pi0::load(&dir, Pi0Options { dtype: a.dtype.dtype(), device: a.device()?, ..Pi0Options::default() })?;
     let load_s = t0.elapsed().as_secs_f64();
     let noise = Some(vla_models::synth::Rng::new(0).normal(policy.info().horizon * 32, 0.0, 1.0));
     let mut base = None;

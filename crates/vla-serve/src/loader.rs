@@ -64,7 +64,7 @@ fn side_file(cfg: &ModelConfig, key: &str, spec: &str) -> anyhow::Result<PathBuf
 }
 
 /// The candle device a config names (CUDA needs a `--features cuda` build).
-fn device_of(device: &str) -> anyhow::Result<candle_core::Device> {
+pub(crate) fn device_of(device: &str) -> anyhow::Result<candle_core::Device> {
     match parse_device(device).map_err(anyhow::Error::msg)? {
         DeviceName::Cpu => Ok(candle_core::Device::Cpu),
         DeviceName::Cuda(i) => candle_core::Device::new_cuda(i).map_err(|e| anyhow::anyhow!("device `{device}`: {e}")),

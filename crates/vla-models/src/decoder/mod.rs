@@ -360,7 +360,7 @@ impl Decoder {
             let fb = f.get(b)?;
             let memory = u.samples.get(b).and_then(|s| s.memory.as_ref());
             rows.push(match (u.controller.injection(l, site, b), memory) {
-                (Some(p), Some(m)) => uaor::reinject(&x.get(b)?, &fb, m, ctx.real_rows[b].as_ref(), p)?,
+                (Some(p), Some(m)) => uaor::reinject_with(&x.get(b)?, &fb, m, ctx.real_rows[b].as_ref(), p, &crate::nn::matmul_t)?,
                 _ => fb,
             });
         }

@@ -1,8 +1,9 @@
 //! Scaled dot-product attention, one function for every module (decoder, ViTs, DiT).
 //!
-//! The plain path is candle's tensor ops. When the opt-in system BLAS is active and
-//! everything is CPU f32, a fused path runs each head as two `sgemm`s around an in-place
-//! masked softmax: no score tensor per op, no copies of grouped K/V, no candle GEMM.
+//! The plain path is candle's tensor ops (any device). On the CPU a fused path runs each head
+//! as two GEMMs around an in-place masked softmax: no score tensor per op, no copies of
+//! grouped K/V. Its GEMM is the opt-in system BLAS when one is loaded, else the `gemm` crate
+//! that candle's own matmul runs on.
 
 use candle_core::cpu::kernels::VecOps;
 use candle_core::{CpuStorage, DType, Storage, Tensor};
@@ -22,19 +23,23 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
     if let (Ok((b, h, s, hd)), Ok(t)) = (q.dims4(), k.dim(2)) {
         super::count_matmul(2 * b * h * s, t, hd);
     }
-    if let Some(b) = blas::get() {
-        if fused_applies(q, k, v, mask) {
-            return fused(b, q, k, v, scale, mask);
-        }
-        // bf16 with an f32 softmax: the same fused f32 core, between casts. Scores are not
-        // rounded to bf16 before the softmax as eager torch does, so this is closer to exact.
-        if f32_softmax && q.dtype() == DType::BF16 && q.device().is_cpu() {
-            let (q, k, v) = (q.to_dtype(DType::F32)?, k.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?);
-            if fused_applies(&q, &k, &v, mask) {
-                return Ok(fused(b, &q, &k, &v, scale, mask)?.to_dtype(DType::BF16)?);
-            }
+    let core = Core::get();
+    if fused_applies(q, k, v, mask) {
+        return fused(core, q, k, v, scale, mask);
+    }
+    // bf16 with an f32 softmax: the same fused f32 core, between casts. Scores are not
+    // rounded to bf16 before the softmax as eager torch does, so this is closer to exact.
+    if f32_softmax && q.dtype() == DType::BF16 && q.device().is_cpu() {
+        let (q, k, v) = (q.to_dtype(DType::F32)?, k.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?);
+        if fused_applies(&q, &k, &v, mask) {
+            return Ok(fused(core, &q, &k, &v, scale, mask)?.to_dtype(DType::BF16)?);
         }
     }
+    attention_ops(q, k, v, scale, mask, f32_softmax)
+}
+
+/// [`attention`] as candle's tensor ops, on any device (the fused core's reference).
+pub fn attention_ops(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>, f32_softmax: bool) -> Result<Tensor> {
     let groups = q.dim(1)? / k.dim(1)?;
     let (k, v) = (repeat_kv(k, groups)?, repeat_kv(v, groups)?);
     let scores = (q.matmul(&k.t()?)? * scale)?;
@@ -55,6 +60,49 @@ pub fn repeat_kv(x: &Tensor, groups: usize) -> Result<Tensor> {
     }
     let (b, kv, t, hd) = x.dims4()?;
     Ok(x.unsqueeze(2)?.expand((b, kv, groups, t, hd))?.reshape((b, kv * groups, t, hd))?)
+}
+
+/// The fused core's GEMM.
+#[derive(Clone, Copy)]
+enum Core {
+    Blas(&'static Blas),
+    /// candle's own kernel (the `gemm` crate), on candle's thread count.
+    Gemm,
+}
+
+impl Core {
+    fn get() -> Self {
+        blas::get().map_or(Core::Gemm, Core::Blas)
+    }
+
+    /// Row-major `c = alpha · op(a) · op(b)` for `op(a)` `[m, k]`, `op(b)` `[k, n]` (`trans_*`:
+    /// the slice holds the transpose), all densely packed; `c` is overwritten.
+    #[allow(clippy::too_many_arguments)]
+    fn sgemm(self, trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, alpha: f32, a: &[f32], b: &[f32], c: &mut [f32]) -> candle_core::Result<()> {
+        match self {
+            Core::Blas(blas) => blas.sgemm(trans_a, trans_b, m, n, k, alpha, a, b, 0.0, c),
+            Core::Gemm => {
+                if a.len() < m * k || b.len() < k * n || c.len() < m * n {
+                    return Err(candle_core::Error::Msg(format!("gemm: slices shorter than [{m}, {k}] x [{k}, {n}]")));
+                }
+                // (row stride, column stride) of op(a) and op(b) in their slices.
+                let (a_rs, a_cs) = if trans_a { (1, m) } else { (k, 1) };
+                let (b_rs, b_cs) = if trans_b { (1, k) } else { (n, 1) };
+                let threads = candle_core::utils::get_num_threads();
+                let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+                // SAFETY: the lengths were checked against every index the strides address;
+                // with `read_dst` false the kernel writes `c` without reading it. (The crate's
+                // `alpha` scales the old `c`, its `beta` the product.)
+                unsafe {
+                    gemm::gemm(
+                        m, n, k, c.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), a_cs as isize, a_rs as isize, b.as_ptr(), b_cs as isize, b_rs as isize, 0.0, alpha,
+                        false, false, false, par,
+                    )
+                };
+                Ok(())
+            }
+        }
+    }
 }
 
 fn fused_applies(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> bool {
@@ -78,7 +126,7 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     Ok(f(&data[start..end]))
 }
 
-fn fused(b: &'static Blas, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
+fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     let ((nb, h, s, hd), (_, hk, t, _)) = (q.dims4()?, k.dims4()?);
     // The mask as one [S, T] block per (batch, head), broadcast by index.
     let mask = match mask {
@@ -100,13 +148,13 @@ fn fused(b: &'static Blas, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask:
                     let (bi, hi) = (bh / h, bh % h);
                     let kvh = bi * hk + hi / (h / hk);
                     let (qh, kh, vh) = (&q[bh * s * hd..][..s * hd], &k[kvh * t * hd..][..t * hd], &v[kvh * t * hd..][..t * hd]);
-                    b.sgemm(false, true, s, t, hd, scale as f32, qh, kh, 0.0, &mut scores)?;
+                    core.sgemm(false, true, s, t, hd, scale as f32, qh, kh, &mut scores)?;
                     let block = mask.as_ref().map(|(m, mb, mh)| {
                         let idx = (if *mb == 1 { 0 } else { bi }) * mh + if *mh == 1 { 0 } else { hi };
                         &m[idx * s * t..][..s * t]
                     });
                     softmax_rows(&mut scores, t, block);
-                    b.sgemm(false, false, s, hd, t, 1.0, &scores, vh, 0.0, out)
+                    core.sgemm(false, false, s, hd, t, 1.0, &scores, vh, out)
                 })
             })
         })
@@ -140,14 +188,36 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
-    /// The fused path against the plain one (run only when VLA_SERVE_BLAS is set; CI's plain
-    /// run covers the plain path through every parity suite).
+    /// The fused path, on candle's GEMM and (when VLA_SERVE_BLAS is set) the system BLAS,
+    /// against candle's op-by-op attention.
     #[test]
     fn fused_attention_matches_plain_ops() -> Result<()> {
-        let Some(b) = blas::get() else {
-            eprintln!("notice: VLA_SERVE_BLAS is unset or unloadable; the fused attention is not exercised");
-            return Ok(());
-        };
+        let cores: Vec<Core> = std::iter::once(Core::Gemm).chain(blas::get().map(Core::Blas)).collect();
+        for core in cores {
+            fused_matches_plain(core)?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn gemm_core_handles_every_transpose() -> Result<()> {
+        let dev = Device::Cpu;
+        let (m, n, k) = (5, 7, 3);
+        let a = Tensor::randn(0f32, 1.0, (m, k), &dev)?;
+        let b = Tensor::randn(0f32, 1.0, (k, n), &dev)?;
+        let want = (a.matmul(&b)? * 0.5)?.flatten_all()?.to_vec1::<f32>()?;
+        for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
+            let slice = |t: &Tensor, tr: bool| -> Result<Vec<f32>> { Ok(if tr { t.t()?.contiguous()? } else { t.clone() }.flatten_all()?.to_vec1::<f32>()?) };
+            let mut c = vec![f32::NAN; m * n];
+            Core::Gemm.sgemm(ta, tb, m, n, k, 0.5, &slice(&a, ta)?, &slice(&b, tb)?, &mut c)?;
+            let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            assert!(err < 1e-5, "trans ({ta}, {tb}): max abs error {err}");
+        }
+        assert!(Core::Gemm.sgemm(false, false, m, n, k, 1.0, &[0.0; 3], &[0.0; 21], &mut [0.0; 35]).is_err());
+        Ok(())
+    }
+
+    fn fused_matches_plain(core: Core) -> Result<()> {
         let dev = Device::Cpu;
         let q = Tensor::randn(0f32, 1.0, (2, 4, 5, 8), &dev)?;
         let k = Tensor::randn(0f32, 1.0, (2, 2, 7, 8), &dev)?;
@@ -160,7 +230,7 @@ mod tests {
             let scores = (q.matmul(&k2.t()?)? * 0.3)?.broadcast_add(&mask)?;
             candle_nn::ops::softmax_last_dim(&scores)?.matmul(&v2)?
         };
-        let got = fused(b, &q, &k, &v, 0.3, Some(&mask))?;
+        let got = fused(core, &q, &k, &v, 0.3, Some(&mask))?;
         let err = (got - plain)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
         assert!(err < 1e-5, "max abs error {err}");
         Ok(())

@@ -6,7 +6,7 @@ pub mod blas;
 pub mod fused;
 pub mod simd;
 
-pub use attention::{attention, repeat_kv};
+pub use attention::{attention, attention_ops, repeat_kv};
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -41,6 +41,12 @@ pub fn linear_b(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Li
 
 pub fn linear(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
     linear_b(inp, out, true, vb)
+}
+
+/// `a · bᵀ` as a bias-free [`Linear`] with weight `b`: counted, and on the system BLAS where
+/// that serves Linears (UaOR's retrieval runs on the model's kernels).
+pub fn matmul_t(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    Linear::new(b.clone(), None).forward(a)
 }
 
 /// torch `LayerNorm` (weight and bias).
