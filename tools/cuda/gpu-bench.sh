@@ -4,7 +4,8 @@
 #
 # Here (the CPU machine), once:
 #   tools/cuda/build-check.sh                       # --features cuda binary, ~17 min cold
-#   tools/cuda/gpu-bench.sh --stage                 # copies it to .gpu/ (git-ignored), stripped
+#   tools/cuda/gpu-bench.sh --stage                 # .gpu/vla-serve.xz (git-ignored): stripped, xz
+# (stripped it is 62 MB, over the 64 MiB a device call carries with the tree; xz makes it ~10 MB).
 # Then one device call (`run`, carry [".gpu"], timeout ~540 s):
 #   bash tools/cuda/gpu-bench.sh
 # It writes every JSON line to $OUT/gpu-bench.jsonl (and stdout) and a GPU description to
@@ -18,8 +19,10 @@ if [[ ${1:-} == --stage ]]; then
   src=${CARGO_TARGET_DIR:-/work/target-cuda}/release/vla-serve
   mkdir -p .gpu
   grep -qxF '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >> .git/info/exclude
-  strip -o .gpu/vla-serve "$src"
-  ls -l .gpu/vla-serve
+  strip -o .gpu/vla-serve.tmp "$src"
+  xz -T2 -6 -c .gpu/vla-serve.tmp > .gpu/vla-serve.xz
+  rm .gpu/vla-serve.tmp
+  ls -l .gpu/vla-serve.xz
   exit 0
 fi
 
@@ -37,7 +40,11 @@ print(":".join(sorted(dirs)))
 EOF
 )
 export LD_LIBRARY_PATH=$libs:${LD_LIBRARY_PATH:-}
-bin=$REPO/.gpu/vla-serve
+bin=/tmp/vla-serve
+python3 -c "import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], 'wb'))" .gpu/vla-serve.xz "$bin"
+chmod +x "$bin"
+missing=$(ldd "$bin" | grep 'not found' || true)
+[[ -z $missing ]] || { echo "gpu-bench: libraries not found on this machine: $missing" | tee "$OUT/gpu-bench.jsonl"; exit 1; }
 { nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv; python3 -c "import torch; print('torch', torch.__version__)"; } > "$OUT/gpu.txt" 2>&1 || true
 cat "$OUT/gpu.txt"
 
