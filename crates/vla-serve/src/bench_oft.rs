@@ -33,7 +33,8 @@ fn injected(pred: &vla_models::policies::Prediction) -> usize {
 fn with_lens_bound(mut extra: serde_json::Value, overhead_s: f64, extra_flops: u64, probe: f64, bandwidth: f64, torch: &[serde_json::Value]) -> serde_json::Value {
     const ACTION_ROWS: f64 = 56.0;
     let flops = extra_flops as f64;
-    // Each lens call is 2·rows·V·d FLOPs over V·d f32 weights.
+    // Each lens call is 2·rows·V·d FLOPs over V·d f32 weights. The reinjection's FLOPs (counted
+    // too) inflate this byte figure by their share; on a CPU the FLOP term binds anyway.
     let bytes = flops / (2.0 * ACTION_ROWS) * 4.0;
     let bound = (flops / (probe * 1e9)).max(bytes / (bandwidth * 1e9));
     let t = |c: &str| torch.iter().find(|r| r["config"] == c).and_then(|r| r["median_s"].as_f64());
