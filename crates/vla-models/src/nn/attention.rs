@@ -82,9 +82,7 @@ impl Core {
         match self {
             Core::Blas(blas) => blas.sgemm(trans_a, trans_b, m, n, k, alpha, a, b, 0.0, c),
             Core::Gemm => {
-                if a.len() < m * k || b.len() < k * n || c.len() < m * n {
-                    return Err(candle_core::Error::Msg(format!("gemm: slices shorter than [{m}, {k}] x [{k}, {n}]")));
-                }
+                blas::check_lengths(m, n, k, (a.len(), b.len(), c.len()))?;
                 // (row stride, column stride) of op(a) and op(b) in their slices.
                 let (a_rs, a_cs) = if trans_a { (1, m) } else { (k, 1) };
                 let (b_rs, b_cs) = if trans_b { (1, k) } else { (n, 1) };
@@ -225,11 +223,7 @@ mod tests {
         // A causal-looking mask for batch 0 and an open one for batch 1.
         let m: Vec<f32> = (0..2 * 5 * 7).map(|i| if (i / 35) == 0 && (i % 7) > (i / 7) % 5 + 2 { f32::NEG_INFINITY } else { 0.0 }).collect();
         let mask = Tensor::from_vec(m, (2, 1, 5, 7), &dev)?;
-        let plain = {
-            let (k2, v2) = (repeat_kv(&k, 2)?, repeat_kv(&v, 2)?);
-            let scores = (q.matmul(&k2.t()?)? * 0.3)?.broadcast_add(&mask)?;
-            candle_nn::ops::softmax_last_dim(&scores)?.matmul(&v2)?
-        };
+        let plain = attention_ops(&q, &k, &v, 0.3, Some(&mask), false)?;
         let got = fused(core, &q, &k, &v, 0.3, Some(&mask))?;
         let err = (got - plain)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
         assert!(err < 1e-5, "max abs error {err}");

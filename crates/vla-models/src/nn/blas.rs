@@ -170,15 +170,21 @@ struct Gemm {
 }
 
 impl Gemm {
-    fn new(trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, (a, b, c): (usize, usize, usize)) -> candle_core::Result<Self> {
-        if a < m * k || b < k * n || c < m * n {
-            return Err(candle_core::Error::Msg(format!("gemm: slices shorter than [{m}, {k}] x [{k}, {n}]")));
-        }
+    fn new(trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, lens: (usize, usize, usize)) -> candle_core::Result<Self> {
+        check_lengths(m, n, k, lens)?;
         let int = |v: usize| i32::try_from(v).map_err(|_| candle_core::Error::Msg(format!("gemm: dimension {v} exceeds i32")));
         let t = |yes: bool| if yes { TRANS } else { NO_TRANS };
         let (lda, ldb) = (if trans_a { m } else { k }, if trans_b { k } else { n });
         Ok(Self { ta: t(trans_a), tb: t(trans_b), m: int(m)?, n: int(n)?, k: int(k)?, lda: int(lda)?, ldb: int(ldb)? })
     }
+}
+
+/// Errors unless slices of lengths `(a, b, c)` hold `[m, k]`, `[k, n]` and `[m, n]`.
+pub(crate) fn check_lengths(m: usize, n: usize, k: usize, (a, b, c): (usize, usize, usize)) -> candle_core::Result<()> {
+    if a < m * k || b < k * n || c < m * n {
+        return Err(candle_core::Error::Msg(format!("gemm: slices shorter than [{m}, {k}] x [{k}, {n}]")));
+    }
+    Ok(())
 }
 
 /// The custom op: row-major `x [M, K]` times the transpose of `w [N, K]`.
