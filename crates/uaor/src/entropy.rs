@@ -1,7 +1,7 @@
 //! Action Entropy (spec §2): normalized entropy of the top-K logits, per position, averaged
 //! over the action positions of one sample.
 
-use candle_core::{DType, Tensor};
+use candle_core::{CpuStorage, DType, Tensor};
 use rayon::prelude::*;
 
 use crate::Result;
@@ -35,7 +35,14 @@ fn top_k(logits: &[f32], k: usize) -> Vec<f32> {
         sample.select_nth_unstable_by(want - 1, |a, b| b.total_cmp(a));
         let threshold = sample[want - 1];
         if threshold > f32::NEG_INFINITY {
-            let mut cand: Vec<f32> = logits.iter().copied().filter(|&v| v >= threshold).collect();
+            // 16 values at a time: a branch-free test per block (it vectorizes) and the few
+            // blocks holding a candidate filtered one by one. NaN fails every `>=`.
+            let mut cand = Vec::with_capacity(4 * k);
+            for block in logits.chunks(16) {
+                if block.iter().fold(false, |any, &v| any | (v >= threshold)) {
+                    cand.extend(block.iter().copied().filter(|&v| v >= threshold));
+                }
+            }
             if cand.len() >= k {
                 if cand.len() > k {
                     cand.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
@@ -63,16 +70,31 @@ fn entropy_of(values: &[f32]) -> f32 {
         let n = values.iter().filter(|v| **v == f32::INFINITY).count();
         return (n as f64).ln() as f32;
     }
+    // With e = exp(v - max) and S = Σe: -Σ (e/S)·ln(e/S) = ln S - Σ e·(v - max) / S, one exp
+    // and no log per value; a zero e (0 · ln 0) adds nothing, as it must for -inf logits.
     let m = max as f64;
-    let exps: Vec<f64> = values.iter().map(|&v| (v as f64 - m).exp()).collect();
-    let sum: f64 = exps.iter().sum();
-    let h: f64 = exps
-        .iter()
-        .map(|&e| e / sum)
-        .filter(|&p| p > 0.0)
-        .map(|p| -p * p.ln())
-        .sum();
-    h.clamp(0.0, f64::MAX) as f32
+    let (mut sum, mut weighted) = (0f64, 0f64);
+    for &v in values {
+        let d = v as f64 - m;
+        let e = d.exp();
+        if e > 0.0 {
+            sum += e;
+            weighted += e * d;
+        }
+    }
+    (sum.ln() - weighted / sum).clamp(0.0, f64::MAX) as f32
+}
+
+/// `f` on the f32 values of `t` in row-major order: borrowed from a contiguous CPU f32
+/// tensor (the lens' 7 MB of logits per layer are not copied), else converted and copied.
+fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (candle_core::Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) = (&*storage, layout.contiguous_offsets()) {
+            return Ok(f(&data[start..end]));
+        }
+    }
+    Ok(f(&t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?))
 }
 
 /// Mean Action Entropy of one sample from its action-position logits `[N_a, V]`.
@@ -81,9 +103,8 @@ pub fn action_entropy(logits: &Tensor, top_k: usize) -> Result<f32> {
     if n == 0 || v == 0 {
         return Ok(0.0);
     }
-    let flat = logits.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
     // Rows in parallel, summed in row order: the same bits as a sequential loop.
-    let rows: Vec<f32> = flat.par_chunks(v).map(|r| normalized_topk_entropy(r, top_k)).collect();
+    let rows: Vec<f32> = with_host_f32(logits, |flat| flat.par_chunks(v).map(|r| normalized_topk_entropy(r, top_k)).collect())?;
     let sum: f32 = rows.iter().sum();
     Ok((sum / n as f32).clamp(0.0, 1.0))
 }

@@ -1,5 +1,6 @@
 //! `vla-serve bench gemm`: GEMM throughput (`x [M, K] · wᵀ`, a Linear) of candle's kernel, the
-//! opt-in system BLAS (plain, and with the weight packed once as the LM head is) and (with
+//! opt-in system BLAS (plain, and with the weight packed once as the LM head is), our LM-head
+//! panels (`nn::panels`) and (with
 //! `--torch`) PyTorch, at a large probe shape that measures the
 //! cores' usable peak and at the shapes the policies run.
 
@@ -122,6 +123,14 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
             }
             None => None,
         };
+        // The LM head's form without a BLAS: our panels (CPU f32, AVX2 + FMA).
+        let panels_s = match device.is_cpu() && dtype == candle_core::DType::F32 && vla_models::nn::panels::PanelWeight::supported() {
+            true => {
+                let p = vla_models::nn::panels::PanelWeight::pack(&w)?;
+                Some(time(a, &device, || p.forward(&x))?)
+            }
+            false => None,
+        };
         let name = format!("{m}x{k}x{n}");
         let t = torch.iter().find(|r| r["config"] == name.as_str());
         println!(
@@ -131,6 +140,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
                 "gflop": gflops(m, k, n, 1.0), "candle_s": candle_s, "candle_gflops": gflops(m, k, n, candle_s),
                 "blas_s": blas_s, "blas_gflops": blas_s.map(|s| gflops(m, k, n, s)),
                 "blas_packed_s": packed_s, "blas_packed_gflops": packed_s.map(|s| gflops(m, k, n, s)),
+                "panels_s": panels_s, "panels_gflops": panels_s.map(|s| gflops(m, k, n, s)),
                 "torch_s": t.and_then(|r| r["median_s"].as_f64()), "torch_gflops": t.and_then(|r| r["gflops"].as_f64()),
             })
         );

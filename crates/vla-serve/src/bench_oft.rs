@@ -25,9 +25,9 @@ fn injected(pred: &vla_models::policies::Prediction) -> usize {
     }
 }
 
-/// The `entropy` line's overhead against its cost bound (issue 9): the lean lens' extra
-/// matmuls (56 action rows through the LM head per measured layer, plus the reinjection) at
-/// the probe's GFLOP/s, or the LM head's bytes once per lens at the measured bandwidth,
+/// The `entropy` line's overhead (the median of per-round differences to `off`) against its
+/// cost bound (issue 9): the lean lens' extra matmuls (56 action rows through the LM head per
+/// measured layer, plus the reinjection) at the probe's GFLOP/s, or the LM head's bytes once per lens at the measured bandwidth,
 /// whichever is slower; and against PyTorch's every-position lens (the author's patch), when
 /// the reference ran.
 fn with_lens_bound(mut extra: serde_json::Value, overhead_s: f64, extra_flops: u64, probe: f64, bandwidth: f64, torch: &[serde_json::Value]) -> serde_json::Value {
@@ -83,14 +83,16 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     // speed moves every config's median and the probe alike, and overheads stay comparable.
     let configs: Vec<_> = a.configs().into_iter().map(|(name, params)| (name, PredictOptions { trace: params.is_some(), uaor: params, ..PredictOptions::default() })).collect();
     let mut times = vec![Vec::new(); configs.len()];
+    let mut in_forward = vec![Vec::new(); configs.len()];
     let (mut inj, mut flops, mut rates) = (vec![0; configs.len()], vec![0; configs.len()], Vec::new());
     for round in 0..a.warmup + a.iters {
         let rate = probe.once()?;
         for (c, (_, opts)) in configs.iter().enumerate() {
-            let (t, f0) = (Instant::now(), vla_models::nn::matmul_flops());
+            let (t, f0, u0) = (Instant::now(), vla_models::nn::matmul_flops(), vla_models::decoder::uaor_seconds());
             let pred = policy.predict(&[(obs.clone(), opts.clone())])?;
             if round >= a.warmup {
                 times[c].push(t.elapsed().as_secs_f64());
+                in_forward[c].push(vla_models::decoder::uaor_seconds() - u0);
             }
             flops[c] = vla_models::nn::matmul_flops() - f0;
             inj[c] = pred.first().map(injected).unwrap_or(0);
@@ -100,15 +102,32 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         }
     }
     let probe = median(rates);
-    let rows: Vec<_> = configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c])).collect();
+    // UaOR's overhead per round (entropy minus off, run back to back), then the median: this
+    // VM's speed drifts by ±15 % over seconds, which a difference of two medians inherits whole.
+    let of = |name: &str| configs.iter().position(|(n, _)| *n == name).map(|c| &times[c]);
+    let paired = match (of("off"), of("entropy")) {
+        (Some(off), Some(ent)) if !off.is_empty() => Some(median(ent.iter().zip(off).map(|(e, o)| e - o).collect())),
+        _ => None,
+    };
+    let rows: Vec<_> = configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c], median(in_forward[c].clone()))).collect();
     drop(policy);
     let torch = crate::bench::bracket(before, &baseline()?);
     report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
     let (base_s, base_flops) = rows.first().map_or((0.0, 0), |r| (r.1, r.3));
-    for (name, med, inj, flops) in rows {
+    for (name, med, inj, flops, uaor_s) in rows {
         let mut extra = with_flops(json!({"layers": layers}), flops, med, probe);
         if name == "entropy" {
-            extra = with_lens_bound(extra, med - base_s, flops.saturating_sub(base_flops), probe, bandwidth, &torch);
+            extra = with_lens_bound(extra, paired.unwrap_or(med - base_s), flops.saturating_sub(base_flops), probe, bandwidth, &torch);
+            if let Some(o) = extra.as_object_mut() {
+                let r = |v: f64| (v * 1e4).round() / 1e4;
+                o.insert("overhead_of_medians_s".into(), json!(r(med - base_s)));
+                let bound = o.get("lens_bound_s").and_then(|b| b.as_f64()).filter(|b| *b > 0.0);
+                o.insert("uaor_in_forward_over_bound".into(), json!(bound.map(|b| r(uaor_s / b))));
+            }
+        }
+        // UaOR's own work timed inside the forward (lens, entropies, reinjections).
+        if let (Some(o), true) = (extra.as_object_mut(), uaor_s > 0.0) {
+            o.insert("uaor_in_forward_s".into(), json!((uaor_s * 1e4).round() / 1e4));
         }
         report(a, name, med, base_s, inj, &torch, extra);
     }

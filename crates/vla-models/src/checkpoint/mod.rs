@@ -30,3 +30,4 @@ pub use torch::{
     HeadFile, TorchArchive, TorchTensorInfo,
 };
 pub use weights::{convert, get_checked, Weights, INDEX_FILE, SINGLE_FILE};
+pub(crate) use weights::zeroed_f32;

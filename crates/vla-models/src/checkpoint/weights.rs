@@ -401,6 +401,11 @@ fn zeroed<T: Pod>(n: usize) -> Vec<T> {
     v
 }
 
+/// [`zeroed`] for f32 buffers built outside this module (the LM head's panels).
+pub(crate) fn zeroed_f32(n: usize) -> Vec<f32> {
+    zeroed(n)
+}
+
 #[cfg(target_os = "linux")]
 fn advise_huge_pages<T>(v: &mut [T]) {
     const HUGE: usize = 2 << 20;

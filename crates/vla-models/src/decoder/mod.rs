@@ -12,7 +12,9 @@ mod mask;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Embedding, VarBuilder};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::time::Instant;
 
 use crate::nn::Head;
 use uaor::{Controller, Site};
@@ -22,6 +24,37 @@ pub use layers::{Attention, DecoderLayer, Mlp, RmsNorm, Rotary};
 pub use mask::{pad_batch, AttentionMask, KvCache, MaskKind};
 
 use crate::{Error, Result};
+
+/// Wall nanoseconds the process spent in UaOR's own work inside decoder forwards (the logit
+/// lens with its entropies, and the reinjections), for benchmarks: an overhead timed where it
+/// runs, which a drifting VM does not blur as it blurs the difference of two forwards.
+static UAOR_NANOS: AtomicU64 = AtomicU64::new(0);
+
+/// Seconds spent so far in UaOR's work inside decoder forwards (see [`UAOR_NANOS`]).
+pub fn uaor_seconds() -> f64 {
+    UAOR_NANOS.load(Ordering::Relaxed) as f64 / 1e9
+}
+
+thread_local! {
+    static IN_UAOR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f`, adding its wall time to [`UAOR_NANOS`] unless an enclosing call already counts it
+/// (a layer recomputed for a current-layer injection holds its own reinjection).
+fn timed_uaor<T>(f: impl FnOnce() -> T) -> T {
+    struct Outermost(Instant);
+    impl Drop for Outermost {
+        fn drop(&mut self) {
+            UAOR_NANOS.fetch_add(self.0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+            IN_UAOR.with(|c| c.set(false));
+        }
+    }
+    if IN_UAOR.with(|c| c.replace(true)) {
+        return f();
+    }
+    let _counted = Outermost(Instant::now());
+    f()
+}
 
 /// Where the LM head's weights come from.
 pub enum LmHead {
@@ -315,9 +348,15 @@ impl Decoder {
         let (mut out, kv) = self.layer_forward(l, x, past, ctx, uaor.as_deref())?;
         if let Some(u) = uaor.as_deref_mut() {
             if u.controller.any_wants_entropy(l) {
-                let entropies = self.lens_entropies(l, &out, u)?;
-                if u.controller.observe(l, &entropies).into_iter().any(|r| r) {
-                    out = self.layer_forward(l, x, past, ctx, Some(u))?.0;
+                let recomputed = timed_uaor(|| -> Result<Option<Tensor>> {
+                    let entropies = self.lens_entropies(l, &out, u)?;
+                    match u.controller.observe(l, &entropies).into_iter().any(|r| r) {
+                        true => Ok(Some(self.layer_forward(l, x, past, ctx, Some(u))?.0)),
+                        false => Ok(None),
+                    }
+                })?;
+                if let Some(r) = recomputed {
+                    out = r;
                 }
             }
         }
@@ -355,6 +394,10 @@ impl Decoder {
         if !u.controller.any_injection(l, site) {
             return Ok(f);
         }
+        timed_uaor(|| self.blend(l, site, x, f, ctx, u))
+    }
+
+    fn blend(&self, l: usize, site: Site, x: &Tensor, f: Tensor, ctx: &LayerCtx, u: &Uaor) -> Result<Tensor> {
         let mut rows = Vec::with_capacity(f.dim(0)?);
         for b in 0..f.dim(0)? {
             let fb = f.get(b)?;

@@ -4,6 +4,7 @@
 pub mod attention;
 pub mod blas;
 pub mod fused;
+pub mod panels;
 pub mod simd;
 
 pub use attention::{attention, attention_ops, repeat_kv};
@@ -94,20 +95,29 @@ impl Module for Linear {
 }
 
 /// A large projection read a few rows at a time: the LM head, for UaOR's logit lens and
-/// next-token logits. With a system BLAS that can pack ([`blas`]), the weight is packed once
-/// and the plain copy dropped, since MKL would otherwise re-pack all of it on every call;
-/// otherwise a plain [`Linear`].
+/// next-token logits. Its weight is packed once and the plain copy dropped, since a GEMM would
+/// otherwise re-pack all of it on every call: by the system BLAS where one can ([`blas`]),
+/// else, for CPU f32 with AVX2 + FMA, in our panels ([`panels`]); otherwise a plain [`Linear`].
 #[derive(Debug)]
 pub enum Head {
     Plain(Linear),
     Packed(blas::PackedWeight),
+    Panels(panels::PanelWeight),
+}
+
+/// `VLA_SERVE_PANEL_HEAD=off` keeps the LM head a plain Linear on candle's GEMM (to measure the
+/// panels against it; the outputs differ only in f32 rounding).
+fn panels_enabled() -> bool {
+    !matches!(std::env::var("VLA_SERVE_PANEL_HEAD").as_deref(), Ok("off" | "0"))
 }
 
 impl Head {
-    /// Packs `weight` `[out, in]` when a loaded BLAS can (CPU, f32 or bf16).
+    /// Packs `weight` `[out, in]` when a loaded BLAS can (CPU, f32), or in panels (CPU f32).
     pub fn new(weight: Tensor) -> candle_core::Result<Self> {
+        let cpu_f32 = weight.device().is_cpu() && weight.dtype() == DType::F32;
         match blas::get() {
             Some(b) if weight.device().is_cpu() && b.can_pack(weight.dtype()) => Ok(Self::Packed(b.pack(&weight)?)),
+            None if cpu_f32 && panels_enabled() && panels::PanelWeight::supported() => Ok(Self::Panels(panels::PanelWeight::pack(&weight)?)),
             _ => Ok(Self::Plain(Linear::new(weight, None))),
         }
     }
@@ -121,17 +131,22 @@ impl Head {
         match self {
             Self::Plain(l) => l.weight().dtype(),
             Self::Packed(p) => p.dtype(),
+            Self::Panels(p) => p.dtype(),
         }
     }
 }
 
 impl Module for Head {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let count = |(n, k): (usize, usize)| count_matmul(x.elem_count() / k.max(1), n, k);
         match self {
             Self::Plain(l) => l.forward(x),
             Self::Packed(p) => {
-                let (n, k) = p.dims();
-                count_matmul(x.elem_count() / k.max(1), n, k);
+                count(p.dims());
+                p.forward(x)
+            }
+            Self::Panels(p) => {
+                count(p.dims());
                 p.forward(x)
             }
         }

@@ -1,0 +1,303 @@
+//! The LM head re-laid once in 16-column panels for `x · wᵀ` at a few rows (UaOR's logit lens:
+//! 56 action rows through a 32k vocabulary), with an AVX2 + FMA kernel. candle's GEMM packs
+//! the whole `[V, d]` weight on every such call, which holds it to 0.6–0.75 of the cores' peak at
+//! these shapes; here the weight is packed at load, in place of the plain copy, and each call
+//! only packs its few rows. Every output sums its products in the same order whatever the row
+//! count, so a batch's rows equal the same rows run alone, bit for bit.
+
+use candle_core::{CpuStorage, DType, Device, Tensor};
+use rayon::prelude::*;
+
+/// Output columns per panel: two 8-lane registers.
+const NR: usize = 16;
+/// Rows per micro-kernel: 6 × 2 accumulators, 2 panel loads and a broadcast fill 15 of the 16
+/// AVX registers.
+const MR: usize = 6;
+/// Depth per pass: a row block's `6 × 1024` f32 (24 KiB) stays in L1 while the panel's
+/// `1024 × 16` (64 KiB) streams from L2; 128–512 measured slower on Zen 3 (`bench gemm`).
+const KC: usize = 1024;
+
+/// `w [N, K]` as panels: `data[p·16K + k·16 + j] = w[16p + j, k]`, the last panel zero-padded.
+pub struct PanelWeight {
+    data: Vec<f32>,
+    n: usize,
+    k: usize,
+}
+
+impl std::fmt::Debug for PanelWeight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PanelWeight").field("n", &self.n).field("k", &self.k).finish()
+    }
+}
+
+fn err(msg: String) -> candle_core::Error {
+    candle_core::Error::Msg(format!("panel head: {msg}"))
+}
+
+/// The f32 slice of a contiguous CPU tensor.
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> candle_core::Result<R>) -> candle_core::Result<R> {
+    let (storage, l) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(CpuStorage::F32(s)) => f(super::blas::dense(s, l)?),
+        _ => Err(err(format!("needs a CPU f32 tensor, got {:?} on {:?}", t.dtype(), t.device()))),
+    }
+}
+
+impl PanelWeight {
+    /// Whether this CPU runs the kernel (x86-64 with AVX2 and FMA).
+    pub fn supported() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// Packs a CPU f32 weight `w [N, K]`.
+    pub fn pack(w: &Tensor) -> candle_core::Result<Self> {
+        if !Self::supported() {
+            return Err(err("this CPU has no AVX2 + FMA".into()));
+        }
+        let (n, k) = w.dims2()?;
+        let w = w.contiguous()?;
+        let mut data = crate::checkpoint::zeroed_f32(n.div_ceil(NR) * NR * k);
+        with_f32(&w, |src| {
+            data.par_chunks_mut(NR * k).enumerate().for_each(|(p, panel)| {
+                for j in 0..NR.min(n - p * NR) {
+                    let row = &src[(p * NR + j) * k..(p * NR + j + 1) * k];
+                    for (kk, v) in row.iter().enumerate() {
+                        panel[kk * NR + j] = *v;
+                    }
+                }
+            });
+            Ok(())
+        })?;
+        Ok(Self { data, n, k })
+    }
+
+    pub fn dtype(&self) -> DType {
+        DType::F32
+    }
+
+    /// `[N, K]` of the packed weight.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    /// `x [.., K] · wᵀ` → `[.., N]`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, k) = (self.n, self.k);
+        let dims = x.dims().to_vec();
+        if dims.last() != Some(&k) || x.dtype() != DType::F32 || !x.device().is_cpu() {
+            return Err(err(format!("x {dims:?} {:?} on {:?} vs an f32 w [{n}, {k}]", x.dtype(), x.device())));
+        }
+        let m = x.elem_count() / k.max(1);
+        let x = x.reshape((m, k))?.contiguous()?;
+        let a = with_f32(&x, |a| Ok(pack_rows(a, m, k)))?;
+        let mut c = vec![0f32; m * n];
+        self.multiply(&a, m, &mut c);
+        let mut out = dims;
+        if let Some(last) = out.last_mut() {
+            *last = n;
+        }
+        Tensor::from_vec(c, out, &Device::Cpu)
+    }
+
+    /// `c [m, n] = a · wᵀ`, the panels split over the thread pool.
+    fn multiply(&self, a: &[f32], m: usize, c: &mut [f32]) {
+        let (n, k) = (self.n, self.k);
+        let panels = n.div_ceil(NR);
+        let tasks = (rayon::current_num_threads() * 8).clamp(1, panels.max(1));
+        let per = panels.div_ceil(tasks);
+        let c_ptr = SendPtr(c.as_mut_ptr());
+        (0..tasks).into_par_iter().for_each(|t| {
+            let c_ptr = &c_ptr;
+            for p in t * per..((t + 1) * per).min(panels) {
+                let cols = NR.min(n - p * NR);
+                let panel = &self.data[p * NR * k..(p + 1) * NR * k];
+                for k0 in (0..k).step_by(KC) {
+                    let kl = KC.min(k - k0);
+                    // The next depth pass (or panel) follows in memory: the first row block
+                    // prefetches it into L2, one line per depth, so no block waits on DRAM.
+                    let after = (p * NR * k + (k0 + kl) * NR).min(self.data.len());
+                    let ahead = &self.data[after..(after + kl * NR).min(self.data.len())];
+                    for r0 in (0..m).step_by(MR) {
+                        let rows = MR.min(m - r0);
+                        let a_blk = &a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows];
+                        let prefetch = if r0 == 0 { ahead } else { &[] };
+                        // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `kl × rows`,
+                        // the panel slice `kl × 16`; task `t` alone writes columns
+                        // `[16p, 16p + cols)` of rows `[r0, r0 + rows)` of `c` (`m × n`).
+                        unsafe {
+                            let c_blk = c_ptr.0.add(r0 * n + p * NR);
+                            let b = &panel[k0 * NR..(k0 + kl) * NR];
+                            tile(Tile { rows, kl, a: a_blk, b, prefetch, c: c_blk, ldc: n, cols, accumulate: k0 > 0 });
+                        }
+                    }
+                }
+            }
+        });
+    }
+}
+
+/// A raw output pointer shared by tasks that write disjoint parts.
+struct SendPtr(*mut f32);
+// SAFETY: every task writes its own panels' columns only.
+unsafe impl Sync for SendPtr {}
+
+/// `a [m, k]` as row blocks of up to 6, each depth-major: block `r0` stores
+/// `a[r0 + i, kk]` at `r0·k + kk·rows + i`, so a kernel reads its rows' values for one depth
+/// side by side.
+fn pack_rows(a: &[f32], m: usize, k: usize) -> Vec<f32> {
+    let mut out = vec![0f32; m * k];
+    for r0 in (0..m).step_by(MR) {
+        let rows = MR.min(m - r0);
+        let blk = &mut out[r0 * k..(r0 + rows) * k];
+        for i in 0..rows {
+            for (kk, v) in a[(r0 + i) * k..(r0 + i + 1) * k].iter().enumerate() {
+                blk[kk * rows + i] = *v;
+            }
+        }
+    }
+    out
+}
+
+/// One row block against one panel at one depth pass.
+struct Tile<'a> {
+    rows: usize,
+    /// Depths in this pass.
+    kl: usize,
+    /// `kl × rows`, depth-major.
+    a: &'a [f32],
+    /// `kl × 16`, depth-major.
+    b: &'a [f32],
+    /// Panel data to pull into L2, one 16-value line per depth (may be empty).
+    prefetch: &'a [f32],
+    /// The `rows × cols` output block, row stride `ldc`.
+    c: *mut f32,
+    ldc: usize,
+    cols: usize,
+    /// Add to `c` (a later depth pass) instead of storing.
+    accumulate: bool,
+}
+
+/// Runs `t` with the kernel for its row count.
+///
+/// # Safety
+/// AVX2 and FMA are available; `a` and `b` hold `kl` depths; `c` points at a `rows × cols`
+/// block with row stride `ldc`, this caller's alone.
+unsafe fn tile(t: Tile) {
+    #[cfg(target_arch = "x86_64")]
+    match t.rows {
+        6 => kernel::<6>(t),
+        5 => kernel::<5>(t),
+        4 => kernel::<4>(t),
+        3 => kernel::<3>(t),
+        2 => kernel::<2>(t),
+        _ => kernel::<1>(t),
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = t;
+}
+
+/// `R` rows × 16 columns over `kl` depths in registers, then stored (or added, after the first
+/// pass) into `c`: the columns past `cols` (the padded panel's tail) are dropped.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel<const R: usize>(t: Tile) {
+    use std::arch::x86_64::*;
+    let (a, b, kl) = (t.a.as_ptr(), t.b.as_ptr(), t.kl.min(t.a.len() / R).min(t.b.len() / NR));
+    let mut s = [[_mm256_setzero_ps(); 2]; R];
+    let step = |s: &mut [[__m256; 2]; R], kk: usize| {
+        let b0 = _mm256_loadu_ps(b.add(kk * NR));
+        let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
+        for (i, si) in s.iter_mut().enumerate() {
+            let av = _mm256_broadcast_ss(&*a.add(kk * R + i));
+            si[0] = _mm256_fmadd_ps(av, b0, si[0]);
+            si[1] = _mm256_fmadd_ps(av, b1, si[1]);
+        }
+    };
+    let ahead = (t.prefetch.len() / NR).min(kl);
+    for kk in 0..ahead {
+        _mm_prefetch::<_MM_HINT_T1>(t.prefetch.as_ptr().add(kk * NR) as *const i8);
+        step(&mut s, kk);
+    }
+    for kk in ahead..kl {
+        step(&mut s, kk);
+    }
+    for (i, si) in s.iter().enumerate() {
+        let mut tile = [0f32; NR];
+        _mm256_storeu_ps(tile.as_mut_ptr(), si[0]);
+        _mm256_storeu_ps(tile.as_mut_ptr().add(8), si[1]);
+        let row = std::slice::from_raw_parts_mut(t.c.add(i * t.ldc), t.cols);
+        if t.accumulate {
+            row.iter_mut().zip(&tile).for_each(|(o, v)| *o += v);
+        } else {
+            row.copy_from_slice(&tile[..t.cols]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `x · wᵀ` in f64, the truth the f32 kernels round from.
+    fn reference(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f64> {
+        (0..m * n).map(|o| (0..k).map(|kk| x[(o / n) * k + kk] as f64 * w[(o % n) * k + kk] as f64).sum()).collect()
+    }
+
+    #[test]
+    fn matches_an_f64_product_at_ragged_shapes() -> candle_core::Result<()> {
+        if !PanelWeight::supported() {
+            return Ok(());
+        }
+        // Rows past one block and a remainder, a partial last panel, depths that end
+        // within the first pass and one over three passes (the accumulating stores).
+        for (m, n, k) in [(1, 1, 1), (7, 17, 300), (13, 40, 513), (56, 100, 256), (6, 16, 1), (5, 33, 2100)] {
+            let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
+            let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
+            let got = PanelWeight::pack(&w)?.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
+            let truth = reference(&x.flatten_all()?.to_vec1()?, &w.flatten_all()?.to_vec1()?, m, n, k);
+            assert_eq!(got.len(), m * n);
+            for (g, t) in got.iter().zip(&truth) {
+                // f32 accumulation over k terms of unit variance: error ~ k · eps · |terms|.
+                assert!((*g as f64 - t).abs() <= 1e-6 * k as f64 * 4.0, "{m}x{n}x{k}: {g} vs {t}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn a_row_gives_the_same_bits_alone_and_in_a_batch() -> candle_core::Result<()> {
+        if !PanelWeight::supported() {
+            return Ok(());
+        }
+        let (n, k) = (50, 700);
+        let w = PanelWeight::pack(&Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?)?;
+        let x = Tensor::randn(0f32, 1.0, (3, 11, k), &Device::Cpu)?;
+        let batch = w.forward(&x)?;
+        assert_eq!(batch.dims(), &[3, 11, n]);
+        for (b, r) in [(0, 0), (1, 5), (2, 10)] {
+            let solo = w.forward(&x.get(b)?.get(r)?.unsqueeze(0)?)?.squeeze(0)?;
+            let from_batch = batch.get(b)?.get(r)?;
+            assert_eq!(solo.to_vec1::<f32>()?, from_batch.to_vec1::<f32>()?, "row ({b}, {r})");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn rejects_inputs_it_cannot_take() -> candle_core::Result<()> {
+        if !PanelWeight::supported() {
+            return Ok(());
+        }
+        let w = PanelWeight::pack(&Tensor::zeros((4, 8), DType::F32, &Device::Cpu)?)?;
+        assert!(w.forward(&Tensor::zeros((2, 7), DType::F32, &Device::Cpu)?).is_err());
+        assert!(w.forward(&Tensor::zeros((2, 8), DType::BF16, &Device::Cpu)?).is_err());
+        assert!(PanelWeight::pack(&Tensor::zeros((4, 8), DType::BF16, &Device::Cpu)?).is_err());
+        Ok(())
+    }
+}
