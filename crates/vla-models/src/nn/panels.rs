@@ -65,7 +65,7 @@ impl PanelWeight {
         let w = w.contiguous()?;
         let mut data = crate::checkpoint::zeroed_f32(n.div_ceil(NR) * NR * k);
         with_f32(&w, |src| {
-            data.par_chunks_mut(NR * k).enumerate().for_each(|(p, panel)| {
+            data.par_chunks_mut((NR * k).max(1)).enumerate().for_each(|(p, panel)| {
                 for j in 0..NR.min(n - p * NR) {
                     let row = &src[(p * NR + j) * k..(p * NR + j + 1) * k];
                     for (kk, v) in row.iter().enumerate() {
@@ -94,25 +94,38 @@ impl PanelWeight {
         if dims.last() != Some(&k) || x.dtype() != DType::F32 || !x.device().is_cpu() {
             return Err(err(format!("x {dims:?} {:?} on {:?} vs an f32 w [{n}, {k}]", x.dtype(), x.device())));
         }
-        let m = x.elem_count() / k.max(1);
-        let x = x.reshape((m, k))?.contiguous()?;
-        let a = with_f32(&x, |a| Ok(pack_rows(a, m, k)))?;
-        let mut c = vec![0f32; m * n];
-        self.multiply(&a, m, &mut c);
         let mut out = dims;
         if let Some(last) = out.last_mut() {
             *last = n;
+        }
+        if k == 0 {
+            return Tensor::zeros(out, DType::F32, &Device::Cpu);
+        }
+        let m = x.elem_count() / k;
+        let x = x.reshape((m, k))?.contiguous()?;
+        let a = with_f32(&x, |a| Ok(pack_rows(a, m, k)))?;
+        // Not zero-filled: a fresh 7 MB buffer per lens call would cost its page faults and
+        // clearing, and every element is stored before it is read.
+        let mut c = Vec::<f32>::with_capacity(m * n);
+        // SAFETY: `c` has room for `m · n`; with `k ≥ 1` the first depth pass stores every
+        // one of them (later passes add to stored values), so all are set before `set_len`.
+        unsafe {
+            self.multiply(&a, m, c.as_mut_ptr());
+            c.set_len(m * n);
         }
         Tensor::from_vec(c, out, &Device::Cpu)
     }
 
     /// `c [m, n] = a · wᵀ`, the panels split over the thread pool.
-    fn multiply(&self, a: &[f32], m: usize, c: &mut [f32]) {
+    ///
+    /// # Safety
+    /// `c` is valid for `m · n` writes; `a` is [`pack_rows`] of `m` rows.
+    unsafe fn multiply(&self, a: &[f32], m: usize, c: *mut f32) {
         let (n, k) = (self.n, self.k);
         let panels = n.div_ceil(NR);
         let tasks = (rayon::current_num_threads() * 8).clamp(1, panels.max(1));
         let per = panels.div_ceil(tasks);
-        let c_ptr = SendPtr(c.as_mut_ptr());
+        let c_ptr = SendPtr(c);
         (0..tasks).into_par_iter().for_each(|t| {
             let c_ptr = &c_ptr;
             for p in t * per..((t + 1) * per).min(panels) {
@@ -289,6 +302,24 @@ mod tests {
         Ok(())
     }
 
+    /// The output is not zero-filled, so every element must be stored: over a NaN-filled
+    /// buffer (ragged rows, a partial panel, three depth passes) nothing NaN may remain.
+    #[test]
+    fn stores_every_output_over_garbage() -> candle_core::Result<()> {
+        if !PanelWeight::supported() {
+            return Ok(());
+        }
+        let (m, n, k) = (13, 37, 2100);
+        let w = PanelWeight::pack(&Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?)?;
+        let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
+        let a = pack_rows(&x.flatten_all()?.to_vec1()?, m, k);
+        let mut c = vec![f32::NAN; m * n];
+        // SAFETY: `c` holds `m · n`.
+        unsafe { w.multiply(&a, m, c.as_mut_ptr()) };
+        assert_eq!(c, w.forward(&x)?.flatten_all()?.to_vec1::<f32>()?);
+        Ok(())
+    }
+
     #[test]
     fn rejects_inputs_it_cannot_take() -> candle_core::Result<()> {
         if !PanelWeight::supported() {
@@ -298,6 +329,11 @@ mod tests {
         assert!(w.forward(&Tensor::zeros((2, 7), DType::F32, &Device::Cpu)?).is_err());
         assert!(w.forward(&Tensor::zeros((2, 8), DType::BF16, &Device::Cpu)?).is_err());
         assert!(PanelWeight::pack(&Tensor::zeros((4, 8), DType::BF16, &Device::Cpu)?).is_err());
+        // No depth: every output is the empty sum.
+        let empty = PanelWeight::pack(&Tensor::zeros((4, 0), DType::F32, &Device::Cpu)?)?;
+        let y = empty.forward(&Tensor::zeros((3, 0), DType::F32, &Device::Cpu)?)?;
+        assert_eq!(y.dims(), &[3, 4]);
+        assert_eq!(y.flatten_all()?.to_vec1::<f32>()?, vec![0.0; 12]);
         Ok(())
     }
 }
