@@ -27,9 +27,9 @@ fn injected(pred: &vla_models::policies::Prediction) -> usize {
 
 /// The `entropy` line's overhead (the median of per-round differences to `off`) against its
 /// cost bound (issue 9): the lean lens' extra matmuls (56 action rows through the LM head per
-/// measured layer, plus the reinjection) at the probe's GFLOP/s, or the LM head's bytes once per lens at the measured bandwidth,
-/// whichever is slower; and against PyTorch's every-position lens (the author's patch), when
-/// the reference ran.
+/// measured layer, plus the reinjection) at the probe's GFLOP/s, or the LM head's bytes once
+/// per lens at the measured bandwidth, whichever is slower; and against PyTorch's
+/// every-position lens (the author's patch), when the reference ran.
 fn with_lens_bound(mut extra: serde_json::Value, overhead_s: f64, extra_flops: u64, probe: f64, bandwidth: f64, torch: &[serde_json::Value]) -> serde_json::Value {
     const ACTION_ROWS: f64 = 56.0;
     let flops = extra_flops as f64;
