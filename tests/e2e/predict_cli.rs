@@ -40,6 +40,20 @@ fn json_of(out: &Output) -> Value {
     serde_json::from_slice(&out.stdout).expect("stdout is one JSON object")
 }
 
+/// `s` without terminal colour codes (`ESC [ … m`), which the log's fields carry.
+fn strip_ansi(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    let mut chars = s.chars();
+    while let Some(c) = chars.next() {
+        if c == '\x1b' {
+            chars.by_ref().take_while(|&c| c != 'm').for_each(drop);
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 fn expected_case(name: &str) -> Value {
     let exp: Value = serde_json::from_str(&std::fs::read_to_string(fixtures().join("expected.json")).unwrap()).unwrap();
     exp["observations"][0]["cases"].as_array().unwrap().iter().find(|c| c["name"] == name).unwrap().clone()
@@ -63,6 +77,40 @@ fn contract_json_matches_the_reference_with_uaor_off_and_on() {
         assert_eq!(l["layer"], i);
         assert_eq!(l["injected"], want["injected"][i]);
         assert!((l["entropy"].as_f64().unwrap() - want["entropy"][i].as_f64().unwrap()).abs() < 1e-4);
+    }
+}
+
+/// The CPU kernels are exact speed-ups: with the weights in panels (the default), only the LM
+/// head in panels, or none (candle's GEMM), the same request's actions, entropies and
+/// injection decisions agree to f32 rounding.
+#[test]
+fn the_cpu_kernels_give_the_same_answer_to_rounding() {
+    let args = ["--gamma", "0.5", "--alpha", "0.05", "--trigger", "entropy", "--trace"];
+    let with = |panels: &str| {
+        let mut cmd = Command::new(bin());
+        cmd.env("VLA_SERVE_PANELS", panels).env("RUST_LOG", "vla_serve=debug").env_remove("VLA_SERVE_BLAS");
+        let tiny = fixtures().join("tiny");
+        let (p, w) = (fixtures().join("obs0_primary.png"), fixtures().join("obs0_wrist.png"));
+        cmd.args(["predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction", "Pick up the black bowl"]);
+        cmd.args(["--image", p.to_str().unwrap(), "--image", w.to_str().unwrap(), "--json", "--no-center-crop"]);
+        cmd.args(["--proprio", "-0.052,0.241,1.187,3.121,-0.094,-0.083,0.0412,-0.0389"]).args(args);
+        let out = cmd.output().expect("run vla-serve");
+        let want = match panels { "off" => "candle", "head" => "panels-head", _ => "panels" };
+        let log = strip_ansi(&String::from_utf8_lossy(&out.stderr));
+        // Not where the CPU lacks AVX2 + FMA: there every setting runs candle's GEMM.
+        if vla_models::nn::panels::PanelWeight::supported() {
+            assert!(log.contains(&format!("cpu_f32_kernel={want}")), "VLA_SERVE_PANELS={panels}: {log}");
+        }
+        json_of(&out)
+    };
+    let plain = with("off");
+    for panels in ["head", "on"] {
+        let got = with(panels);
+        assert!(max_rel(&got["actions"], &plain["actions"]) < 1e-5, "VLA_SERVE_PANELS={panels}");
+        for (g, p) in got["trace"]["layers"].as_array().unwrap().iter().zip(plain["trace"]["layers"].as_array().unwrap()) {
+            assert_eq!(g["injected"], p["injected"], "VLA_SERVE_PANELS={panels}");
+            assert!((g["entropy"].as_f64().unwrap() - p["entropy"].as_f64().unwrap()).abs() < 1e-5);
+        }
     }
 }
 

@@ -51,7 +51,7 @@ impl GeluMlp {
     }
 
     pub fn out_dim(&self) -> usize {
-        self.layers.last().map_or(0, |l| l.weight().dims()[0])
+        self.layers.last().map_or(0, |l| l.dims().0)
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {

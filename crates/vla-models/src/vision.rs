@@ -226,13 +226,7 @@ fn tensor(vb: &VarBuilder, name: &str, shape: &[usize]) -> Result<Tensor> {
 }
 
 fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
-    let w = tensor(&vb, "weight", &[out_dim, in_dim])?;
-    let b = if bias {
-        Some(tensor(&vb, "bias", &[out_dim])?)
-    } else {
-        None
-    };
-    Ok(Linear::new(w, b))
+    crate::nn::linear_b(in_dim, out_dim, bias, vb)
 }
 
 /// LayerNorm computed in f32 (as PyTorch does for bf16 inputs), result in the input dtype.
@@ -394,7 +388,7 @@ impl VisionTransformer {
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             cfg: cfg.clone(),
-            patch_embed: Linear::new(weight, Some(bias)),
+            patch_embed: Linear::packed(weight, Some(bias))?,
             cls_token: cfg
                 .class_token
                 .then(|| tensor(&vb, "cls_token", &[1, 1, d]))

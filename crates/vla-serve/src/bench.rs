@@ -226,7 +226,7 @@ pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: u
     let row = torch.iter().find(|r| r["config"] == name);
     let pt = row.and_then(|r| r["median_s"].as_f64());
     let mut rec = json!({
-        "config": name, "dtype": a.dtype_name(), "threads": a.threads, "iters": a.iters,
+        "config": name, "dtype": a.dtype_name(), "threads": a.threads, "iters": a.iters, "cpu_f32_kernel": vla_models::nn::f32_kernel(),
         "injected_layers": injected, "median_s": round(med, 1e4), "overhead_vs_off": round(med / base - 1.0, 1e4),
         "torch_median_s": pt, "ratio_to_torch": pt.map(|p| round(med / p, 1e3)),
     });

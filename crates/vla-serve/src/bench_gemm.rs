@@ -9,6 +9,8 @@ use std::time::Instant;
 use candle_core::{Device, Module, Tensor};
 use serde_json::json;
 
+use vla_models::nn::panels::PanelWeight;
+
 use crate::bench::{median, torch_baseline, BenchArgs};
 
 /// (M, K, N): the peak probe (a 7B layer's projection over 600 tokens), the 7B lens (56 action
@@ -34,18 +36,24 @@ fn time_n(device: &Device, warmup: usize, iters: usize, f: impl Fn() -> candle_c
     Ok(median(times))
 }
 
-/// Our f32 Linear (the BLAS when active) at the probe shape on the bench's device: the usable
-/// peak that the policy benches divide their achieved rate by.
+/// The faster of our f32 GEMMs at the probe shape on the bench's device: the Linear (the BLAS
+/// when active) and, on a CPU that runs them, the LM head's panels. That is the usable peak the
+/// policy benches divide their achieved rate by, and the rate UaOR's lens bound assumes.
 pub(crate) struct Probe {
     x: Tensor,
     lin: vla_models::nn::Linear,
+    panels: Option<PanelWeight>,
 }
 
 impl Probe {
     pub(crate) fn new(device: &Device) -> anyhow::Result<Self> {
         let (m, k, n) = SHAPES[0];
         let (x, w) = (Tensor::randn(0f32, 1.0, (m, k), device)?, Tensor::randn(0f32, 1.0, (n, k), device)?);
-        Ok(Self { x, lin: vla_models::nn::Linear::new(w, None) })
+        let panels = match device.is_cpu() && PanelWeight::supported() {
+            true => Some(PanelWeight::pack(&w)?),
+            false => None,
+        };
+        Ok(Self { x, lin: vla_models::nn::Linear::new(w, None), panels })
     }
 
     /// GFLOP/s of one call.
@@ -55,7 +63,12 @@ impl Probe {
 
     fn median(&self, warmup: usize, iters: usize) -> anyhow::Result<f64> {
         let (m, k, n) = SHAPES[0];
-        Ok(gflops(m, k, n, time_n(self.x.device(), warmup, iters, || self.lin.forward(&self.x))?))
+        let linear = gflops(m, k, n, time_n(self.x.device(), warmup, iters, || self.lin.forward(&self.x))?);
+        let panels = match &self.panels {
+            Some(p) => gflops(m, k, n, time_n(self.x.device(), warmup, iters, || p.forward(&self.x))?),
+            None => 0.0,
+        };
+        Ok(linear.max(panels))
     }
 }
 
@@ -124,12 +137,15 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
             None => None,
         };
         // The LM head's form without a BLAS: our panels (CPU f32, AVX2 + FMA).
-        let panels_s = match device.is_cpu() && dtype == candle_core::DType::F32 && vla_models::nn::panels::PanelWeight::supported() {
+        // The pack is paid once per weight at load: timed once, on a fresh buffer as at load.
+        let (panels_s, pack_s) = match device.is_cpu() && dtype == candle_core::DType::F32 && PanelWeight::supported() {
             true => {
-                let p = vla_models::nn::panels::PanelWeight::pack(&w)?;
-                Some(time(a, &device, || p.forward(&x))?)
+                let t0 = Instant::now();
+                let p = PanelWeight::pack(&w)?;
+                let pack_s = t0.elapsed().as_secs_f64();
+                (Some(time(a, &device, || p.forward(&x))?), Some(pack_s))
             }
-            false => None,
+            false => (None, None),
         };
         let name = format!("{m}x{k}x{n}");
         let t = torch.iter().find(|r| r["config"] == name.as_str());
@@ -141,6 +157,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
                 "blas_s": blas_s, "blas_gflops": blas_s.map(|s| gflops(m, k, n, s)),
                 "blas_packed_s": packed_s, "blas_packed_gflops": packed_s.map(|s| gflops(m, k, n, s)),
                 "panels_s": panels_s, "panels_gflops": panels_s.map(|s| gflops(m, k, n, s)),
+                "panels_pack_s": pack_s, "panels_pack_gbs": pack_s.map(|s| ((n * k * 4) as f64 / s / 1e8).round() / 10.0),
                 "torch_s": t.and_then(|r| r["median_s"].as_f64()), "torch_gflops": t.and_then(|r| r["gflops"].as_f64()),
             })
         );

@@ -55,6 +55,7 @@ fn model_type(dir: &Path) -> anyhow::Result<String> {
 
 pub fn load_policy(spec: &str, choices: &LoadChoices) -> anyhow::Result<Box<dyn Policy>> {
     let mut policy = load_family(spec, choices)?;
+    tracing::debug!(dtype = ?choices.dtype, cpu_f32_kernel = %vla_models::nn::f32_kernel(), "policy loaded");
     if let Some(dtype) = choices.lens_dtype {
         policy.decoder_mut().set_lens_dtype(dtype)?;
         tracing::info!(?dtype, "UaOR's logit lens reads a lower-precision copy of the LM head (approximate)");

@@ -126,7 +126,7 @@ impl FlowMatchingExpert {
         let input = DecoderInput::new(&suffix, mask).with_positions(positions.to_vec()).with_prefix(prefix.cache);
         let out = self.expert.forward(input)?.hidden;
         let actions = out.narrow(1, 1, self.cfg.horizon)?.to_dtype(DType::F32)?;
-        let v = self.action_out_proj.forward(&actions.to_dtype(self.action_out_proj.weight().dtype())?)?;
+        let v = self.action_out_proj.forward(&actions.to_dtype(self.action_out_proj.dtype())?)?;
         Ok(v.to_dtype(DType::F32)?)
     }
 

@@ -37,7 +37,7 @@ pub fn get(vb: &VarBuilder, shape: &[usize], name: &str) -> Result<Tensor> {
 pub fn linear_b(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
     let w = get(&vb, &[out, inp], "weight")?;
     let b = if bias { Some(get(&vb, &[out], "bias")?) } else { None };
-    Ok(Linear::new(w, b))
+    Ok(Linear::packed(w, b)?)
 }
 
 pub fn linear(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
@@ -55,41 +55,102 @@ pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
     Ok(LayerNorm::new(get(&vb, &[size], "weight")?, get(&vb, &[size], "bias")?, eps))
 }
 
-/// torch's `Linear` (`x · wᵀ + b`): candle's, or the opt-in system BLAS ([`blas`]) for CPU f32.
+/// torch's `Linear` (`x · wᵀ + b`): candle's, the opt-in system BLAS ([`blas`]) for CPU f32,
+/// or, for a checkpoint's CPU f32 weight without a BLAS, our panels ([`panels`]).
 #[derive(Clone, Debug)]
 pub struct Linear {
-    inner: candle_nn::Linear,
+    inner: Inner,
+}
+
+#[derive(Clone, Debug)]
+enum Inner {
+    Plain(candle_nn::Linear),
+    /// Packed at load in place of the plain copy (`Arc`: a clone shares it).
+    Panels { w: std::sync::Arc<panels::PanelWeight>, bias: Option<Tensor> },
+}
+
+/// Which weights go into panels without a BLAS: `VLA_SERVE_PANELS=off` none, `head` the LM
+/// head only, anything else (the default) every f32 Linear loaded from a checkpoint. Off or
+/// on, answers differ only by f32 rounding; the switch is there to measure the panels.
+fn panels_enabled(head: bool) -> bool {
+    match std::env::var("VLA_SERVE_PANELS").as_deref() {
+        Ok("off" | "0") => false,
+        Ok("head") => head,
+        _ => true,
+    }
+}
+
+/// The CPU f32 GEMM that checkpoint Linears and the LM head run on, for benchmark reports.
+pub fn f32_kernel() -> &'static str {
+    match (blas::get().is_some(), panels::PanelWeight::supported() && panels_enabled(false), panels_enabled(true)) {
+        (true, _, _) => "blas",
+        (false, true, _) => "panels",
+        (false, false, true) if panels::PanelWeight::supported() => "panels-head",
+        _ => "candle",
+    }
+}
+
+/// Whether `weight` goes into panels: CPU f32, no BLAS loaded, a CPU that runs the kernel.
+fn takes_panels(weight: &Tensor, head: bool) -> bool {
+    let cpu_f32 = weight.device().is_cpu() && weight.dtype() == DType::F32;
+    cpu_f32 && blas::get().is_none() && panels_enabled(head) && panels::PanelWeight::supported()
 }
 
 impl Linear {
+    /// Plain: for a product built per call (packing would cost more than it saves).
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { inner: candle_nn::Linear::new(weight, bias) }
+        Self { inner: Inner::Plain(candle_nn::Linear::new(weight, bias)) }
     }
 
-    pub fn weight(&self) -> &Tensor {
-        self.inner.weight()
+    /// A weight that serves many calls (a checkpoint's): in panels where [`takes_panels`].
+    pub fn packed(weight: Tensor, bias: Option<Tensor>) -> candle_core::Result<Self> {
+        Self::packed_as(weight, bias, false)
     }
 
-    pub fn bias(&self) -> Option<&Tensor> {
-        self.inner.bias()
+    fn packed_as(weight: Tensor, bias: Option<Tensor>, head: bool) -> candle_core::Result<Self> {
+        match takes_panels(&weight, head) {
+            true => Ok(Self { inner: Inner::Panels { w: std::sync::Arc::new(panels::PanelWeight::pack(&weight)?), bias } }),
+            false => Ok(Self::new(weight, bias)),
+        }
+    }
+
+    /// `(out, in)` of the weight.
+    pub fn dims(&self) -> (usize, usize) {
+        match &self.inner {
+            Inner::Plain(l) => l.weight().dims2().unwrap_or((0, 0)),
+            Inner::Panels { w, .. } => w.dims(),
+        }
+    }
+
+    pub fn dtype(&self) -> DType {
+        match &self.inner {
+            Inner::Plain(l) => l.weight().dtype(),
+            Inner::Panels { w, .. } => w.dtype(),
+        }
+    }
+
+    /// Whether the weight is in panels (for tests and the bench's report).
+    pub fn is_panels(&self) -> bool {
+        matches!(self.inner, Inner::Panels { .. })
     }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let w = self.inner.weight();
-        if let (Some(&k), Ok(n)) = (x.dims().last(), w.dim(0)) {
-            count_matmul(x.elem_count() / k.max(1), n, k);
-        }
-        match blas::get() {
-            Some(b) if x.device().is_cpu() && x.dtype() == w.dtype() && (x.dtype() == DType::F32 || (x.dtype() == DType::BF16 && b.has_bf16())) => {
-                let y = b.linear(x, w)?;
-                match self.inner.bias() {
-                    Some(bias) => y.broadcast_add(bias),
-                    None => Ok(y),
+        let (n, k) = self.dims();
+        count_matmul(x.elem_count() / k.max(1), n, k);
+        let (y, bias) = match &self.inner {
+            Inner::Panels { w, bias } => (w.forward(x)?, bias.as_ref()),
+            Inner::Plain(l) => match blas::get() {
+                Some(b) if x.device().is_cpu() && x.dtype() == l.weight().dtype() && (x.dtype() == DType::F32 || (x.dtype() == DType::BF16 && b.has_bf16())) => {
+                    (b.linear(x, l.weight())?, l.bias())
                 }
-            }
-            _ => self.inner.forward(x),
+                _ => return l.forward(x),
+            },
+        };
+        match bias {
+            Some(bias) => y.broadcast_add(bias),
+            None => Ok(y),
         }
     }
 }
@@ -97,58 +158,84 @@ impl Module for Linear {
 /// A large projection read a few rows at a time: the LM head, for UaOR's logit lens and
 /// next-token logits. Its weight is packed once and the plain copy dropped, since a GEMM would
 /// otherwise re-pack all of it on every call: by the system BLAS where one can ([`blas`]),
-/// else, for CPU f32 with AVX2 + FMA, in our panels ([`panels`]); otherwise a plain [`Linear`].
+/// else in a [`Linear`] (in panels for CPU f32 with AVX2 + FMA, see [`panels`]).
 #[derive(Debug)]
 pub enum Head {
-    Plain(Linear),
+    Linear(Linear),
     Packed(blas::PackedWeight),
-    Panels(panels::PanelWeight),
-}
-
-/// `VLA_SERVE_PANEL_HEAD=off` keeps the LM head a plain Linear on candle's GEMM (to measure the
-/// panels against it; the outputs differ only in f32 rounding).
-fn panels_enabled() -> bool {
-    !matches!(std::env::var("VLA_SERVE_PANEL_HEAD").as_deref(), Ok("off" | "0"))
 }
 
 impl Head {
     /// Packs `weight` `[out, in]` when a loaded BLAS can (CPU, f32), or in panels (CPU f32).
     pub fn new(weight: Tensor) -> candle_core::Result<Self> {
-        let cpu_f32 = weight.device().is_cpu() && weight.dtype() == DType::F32;
         match blas::get() {
             Some(b) if weight.device().is_cpu() && b.can_pack(weight.dtype()) => Ok(Self::Packed(b.pack(&weight)?)),
-            None if cpu_f32 && panels_enabled() && panels::PanelWeight::supported() => Ok(Self::Panels(panels::PanelWeight::pack(&weight)?)),
-            _ => Ok(Self::Plain(Linear::new(weight, None))),
+            _ => Ok(Self::Linear(Linear::packed_as(weight, None, true)?)),
         }
     }
 
     /// Unpacked, whatever the BLAS (a head that shares the embedding matrix).
     pub fn plain(weight: Tensor) -> Self {
-        Self::Plain(Linear::new(weight, None))
+        Self::Linear(Linear::new(weight, None))
     }
 
     pub fn dtype(&self) -> DType {
         match self {
-            Self::Plain(l) => l.weight().dtype(),
+            Self::Linear(l) => l.dtype(),
             Self::Packed(p) => p.dtype(),
-            Self::Panels(p) => p.dtype(),
         }
     }
 }
 
 impl Module for Head {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let count = |(n, k): (usize, usize)| count_matmul(x.elem_count() / k.max(1), n, k);
         match self {
-            Self::Plain(l) => l.forward(x),
+            Self::Linear(l) => l.forward(x),
             Self::Packed(p) => {
-                count(p.dims());
-                p.forward(x)
-            }
-            Self::Panels(p) => {
-                count(p.dims());
+                let (n, k) = p.dims();
+                count_matmul(x.elem_count() / k.max(1), n, k);
                 p.forward(x)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>());
+        d.unwrap_or(f32::INFINITY)
+    }
+
+    /// A checkpoint Linear in panels (where this CPU and build take them) gives torch's
+    /// `x · wᵀ + b` up to f32 rounding, with the plain Linear's shape, dims and dtype.
+    #[test]
+    fn a_packed_linear_matches_the_plain_one() -> candle_core::Result<()> {
+        let (n, k) = (37, 300);
+        let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
+        let b = Tensor::randn(0f32, 1.0, n, &Device::Cpu)?;
+        let x = Tensor::randn(0f32, 1.0, (2, 9, k), &Device::Cpu)?;
+        let plain = Linear::new(w.clone(), Some(b.clone()));
+        let packed = Linear::packed(w, Some(b))?;
+        assert_eq!(packed.is_panels(), f32_kernel() == "panels");
+        assert_eq!((packed.dims(), packed.dtype()), ((n, k), DType::F32));
+        let (y, want) = (packed.forward(&x)?, plain.forward(&x)?);
+        assert_eq!(y.dims(), &[2, 9, n]);
+        // Sums of 300 unit-variance products: f32 rounding is ~1e-5 of their size (~17).
+        assert!(max_diff(&y, &want) < 2e-3, "{}", max_diff(&y, &want));
+        Ok(())
+    }
+
+    /// Weights the kernel cannot take stay plain: bf16 is packed by nothing but a BLAS.
+    #[test]
+    fn a_bf16_linear_stays_plain() -> candle_core::Result<()> {
+        let w = Tensor::randn(0f32, 1.0, (8, 16), &Device::Cpu)?.to_dtype(DType::BF16)?;
+        let l = Linear::packed(w, None)?;
+        assert!(!l.is_panels());
+        assert_eq!((l.dims(), l.dtype()), ((8, 16), DType::BF16));
+        Ok(())
     }
 }

@@ -66,10 +66,17 @@ impl PanelWeight {
         let mut data = crate::checkpoint::zeroed_f32(n.div_ceil(NR) * NR * k);
         with_f32(&w, |src| {
             data.par_chunks_mut((NR * k).max(1)).enumerate().for_each(|(p, panel)| {
-                for j in 0..NR.min(n - p * NR) {
-                    let row = &src[(p * NR + j) * k..(p * NR + j + 1) * k];
-                    for (kk, v) in row.iter().enumerate() {
-                        panel[kk * NR + j] = *v;
+                let rows = &src[p * NR * k..((p + 1) * NR).min(n) * k];
+                // Depth blocks of 64: the 4 KiB being written stays in L1 while each of the
+                // panel's rows fills its column, and every output line is written whole
+                // (a row-at-a-time transpose strode over the whole panel: 1–3 GB/s at load).
+                for k0 in (0..k).step_by(64) {
+                    let kl = 64.min(k - k0);
+                    let out = &mut panel[k0 * NR..(k0 + kl) * NR];
+                    for (j, row) in rows.chunks_exact(k).enumerate() {
+                        for (kk, v) in row[k0..k0 + kl].iter().enumerate() {
+                            out[kk * NR + j] = *v;
+                        }
                     }
                 }
             });
