@@ -66,13 +66,14 @@ pub fn repeat_kv(x: &Tensor, groups: usize) -> Result<Tensor> {
 #[derive(Clone, Copy)]
 enum Core {
     Blas(&'static Blas),
-    /// candle's own kernel (the `gemm` crate), on candle's thread count.
-    Gemm,
+    /// candle's own kernel (the `gemm` crate): on candle's thread count, or on the calling
+    /// thread alone (`serial`) where the caller already runs one task per core.
+    Gemm { serial: bool },
 }
 
 impl Core {
     fn get() -> Self {
-        blas::get().map_or(Core::Gemm, Core::Blas)
+        blas::get().map_or(Core::Gemm { serial: false }, Core::Blas)
     }
 
     /// Row-major `c = alpha · op(a) · op(b)` for `op(a)` `[m, k]`, `op(b)` `[k, n]` (`trans_*`:
@@ -81,13 +82,13 @@ impl Core {
     fn sgemm(self, trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, alpha: f32, a: &[f32], b: &[f32], c: &mut [f32]) -> candle_core::Result<()> {
         match self {
             Core::Blas(blas) => blas.sgemm(trans_a, trans_b, m, n, k, alpha, a, b, 0.0, c),
-            Core::Gemm => {
+            Core::Gemm { serial } => {
                 blas::check_lengths(m, n, k, (a.len(), b.len(), c.len()))?;
                 // (row stride, column stride) of op(a) and op(b) in their slices.
                 let (a_rs, a_cs) = if trans_a { (1, m) } else { (k, 1) };
                 let (b_rs, b_cs) = if trans_b { (1, k) } else { (n, 1) };
                 let threads = candle_core::utils::get_num_threads();
-                let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+                let par = if threads > 1 && !serial { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
                 // SAFETY: the lengths were checked against every index the strides address;
                 // with `read_dst` false the kernel writes `c` without reading it. (The crate's
                 // `alpha` scales the old `c`, its `beta` the product.)
@@ -138,46 +139,101 @@ fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Optio
         None => None,
     };
     let mut out = vec![0f32; nb * h * s * hd];
-    with_f32(q, |q| {
-        with_f32(k, |k| {
-            with_f32(v, |v| {
-                let mut scores = vec![0f32; s * t];
-                out.chunks_mut(s * hd).enumerate().try_for_each(|(bh, out)| {
-                    let (bi, hi) = (bh / h, bh % h);
-                    let kvh = bi * hk + hi / (h / hk);
-                    let (qh, kh, vh) = (&q[bh * s * hd..][..s * hd], &k[kvh * t * hd..][..t * hd], &v[kvh * t * hd..][..t * hd]);
-                    core.sgemm(false, true, s, t, hd, scale as f32, qh, kh, &mut scores)?;
-                    let block = mask.as_ref().map(|(m, mb, mh)| {
-                        let idx = (if *mb == 1 { 0 } else { bi }) * mh + if *mh == 1 { 0 } else { hi };
-                        &m[idx * s * t..][..s * t]
-                    });
-                    softmax_rows(&mut scores, t, block);
-                    core.sgemm(false, false, s, hd, t, 1.0, &scores, vh, out)
-                })
-            })
-        })
-    })????;
+    let heads = Heads { h, hk, s, t, hd, scale: scale as f32, mask: mask.as_ref().map(|(m, mb, mh)| (m.as_slice(), *mb, *mh)) };
+    with_f32(q, |q| with_f32(k, |k| with_f32(v, |v| match core {
+        Core::Gemm { .. } => heads.in_query_blocks(q, k, v, &mut out),
+        Core::Blas(_) => heads.one_by_one(core, q, k, v, &mut out),
+    })))????;
     Ok(Tensor::from_vec(out, (nb, h, s, hd), q.device())?)
 }
 
-/// Row-wise `softmax(x + mask)` in place, as candle's `softmax_last_dim` computes it.
+/// Query rows per task of [`Heads::in_query_blocks`]. Whole heads at the bench size (702):
+/// `bench gemm`'s attention row took 0.039 / 0.027 / 0.020 / 0.018 / 0.016 / 0.015 s at blocks
+/// of 16 / 32 / 64 / 128 / 256 / 512, the single-threaded GEMM's per-call packing outweighing
+/// the smaller blocks' cache reuse; longer sequences still split into several tasks.
+const Q_BLOCK: usize = 512;
+
+/// The per-head geometry of one fused attention call over contiguous `[B, H, S, hd]` queries
+/// and `[B, Hkv, T, hd]` keys and values.
+struct Heads<'m> {
+    h: usize,
+    hk: usize,
+    s: usize,
+    t: usize,
+    hd: usize,
+    scale: f32,
+    /// `[mb, mh, S, T]` additive mask values, broadcast over batch and head where 1.
+    mask: Option<(&'m [f32], usize, usize)>,
+}
+
+impl Heads<'_> {
+    /// `(q, k, v, mask)` of head `bh` (batch-major), each its own `[S|T, ·]` block.
+    fn head<'a>(&'a self, bh: usize, q: &'a [f32], k: &'a [f32], v: &'a [f32]) -> (&'a [f32], &'a [f32], &'a [f32], Option<&'a [f32]>) {
+        let (s, t, hd) = (self.s, self.t, self.hd);
+        let (bi, hi) = (bh / self.h, bh % self.h);
+        let kvh = bi * self.hk + hi / (self.h / self.hk);
+        let mask = self.mask.map(|(m, mb, mh)| {
+            let idx = (if mb == 1 { 0 } else { bi }) * mh + if mh == 1 { 0 } else { hi };
+            &m[idx * s * t..][..s * t]
+        });
+        (&q[bh * s * hd..][..s * hd], &k[kvh * t * hd..][..t * hd], &v[kvh * t * hd..][..t * hd], mask)
+    }
+
+    /// Every (head, query block) a task on one core, each GEMM single-threaded: an
+    /// S × T × hd GEMM split over the threads (0.7 k × 0.7 k × 128 at the bench size) spends
+    /// much of its time synchronizing, and the softmax between them is a third parallel pass
+    /// (0.020–0.024 → 0.015 s per bench-size layer).
+    fn in_query_blocks(&self, q: &[f32], k: &[f32], v: &[f32], out: &mut [f32]) -> candle_core::Result<()> {
+        let (t, hd) = (self.t, self.hd);
+        let core = Core::Gemm { serial: true };
+        out.par_chunks_mut(self.s * hd).enumerate().try_for_each(|(bh, out)| {
+            let (qh, kh, vh, mask) = self.head(bh, q, k, v);
+            out.par_chunks_mut(Q_BLOCK * hd).enumerate().try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (blk, out)| {
+                let rows = out.len() / hd;
+                scores.resize(rows * t, 0.0);
+                core.sgemm(false, true, rows, t, hd, self.scale, &qh[blk * Q_BLOCK * hd..][..rows * hd], kh, scores)?;
+                let mask = mask.map(|m| &m[blk * Q_BLOCK * t..][..rows * t]);
+                for (i, row) in scores.chunks_mut(t).enumerate() {
+                    softmax_row(row, mask.map(|m| &m[i * t..][..t]));
+                }
+                core.sgemm(false, false, rows, hd, t, 1.0, scores, vh, out)
+            })
+        })
+    }
+
+    /// Head after head, each GEMM on the BLAS's own threads.
+    fn one_by_one(&self, core: Core, q: &[f32], k: &[f32], v: &[f32], out: &mut [f32]) -> candle_core::Result<()> {
+        let (s, t, hd) = (self.s, self.t, self.hd);
+        let mut scores = vec![0f32; s * t];
+        out.chunks_mut(s * hd).enumerate().try_for_each(|(bh, out)| {
+            let (qh, kh, vh, mask) = self.head(bh, q, k, v);
+            core.sgemm(false, true, s, t, hd, self.scale, qh, kh, &mut scores)?;
+            softmax_rows(&mut scores, t, mask);
+            core.sgemm(false, false, s, hd, t, 1.0, &scores, vh, out)
+        })
+    }
+}
+
+/// `softmax(row + mask)` in place, as candle's `softmax_last_dim` computes it.
+fn softmax_row(row: &mut [f32], mask: Option<&[f32]>) {
+    if let Some(m) = mask {
+        row.iter_mut().zip(m).for_each(|(x, m)| *x += m);
+    }
+    let mut max = f32::NEG_INFINITY;
+    // SAFETY: `row` holds `row.len()` values.
+    unsafe { f32::vec_reduce_max(row.as_ptr(), &mut max, row.len()) };
+    super::simd::exp_shifted_inplace(row, max);
+    let mut sum = 0f32;
+    // SAFETY: as above.
+    unsafe { f32::vec_reduce_sum(row.as_ptr(), &mut sum, row.len()) };
+    row.iter_mut().for_each(|x| *x /= sum);
+}
+
+/// [`softmax_row`] over every `width`-long row, in parallel.
 fn softmax_rows(x: &mut [f32], width: usize, mask: Option<&[f32]>) {
-    let body = |(row, m): (&mut [f32], Option<&[f32]>)| {
-        if let Some(m) = m {
-            row.iter_mut().zip(m).for_each(|(x, m)| *x += m);
-        }
-        let mut max = f32::NEG_INFINITY;
-        // SAFETY: `row` holds `width` values.
-        unsafe { f32::vec_reduce_max(row.as_ptr(), &mut max, width) };
-        super::simd::exp_shifted_inplace(row, max);
-        let mut sum = 0f32;
-        // SAFETY: as above.
-        unsafe { f32::vec_reduce_sum(row.as_ptr(), &mut sum, width) };
-        row.iter_mut().for_each(|x| *x /= sum);
-    };
     match mask {
-        Some(m) => x.par_chunks_mut(width).zip(m.par_chunks(width)).for_each(|(r, m)| body((r, Some(m)))),
-        None => x.par_chunks_mut(width).for_each(|r| body((r, None))),
+        Some(m) => x.par_chunks_mut(width).zip(m.par_chunks(width)).for_each(|(r, m)| softmax_row(r, Some(m))),
+        None => x.par_chunks_mut(width).for_each(|r| softmax_row(r, None)),
     }
 }
 
@@ -190,7 +246,7 @@ mod tests {
     /// against candle's op-by-op attention.
     #[test]
     fn fused_attention_matches_plain_ops() -> Result<()> {
-        let cores: Vec<Core> = std::iter::once(Core::Gemm).chain(blas::get().map(Core::Blas)).collect();
+        let cores: Vec<Core> = std::iter::once(Core::Gemm { serial: false }).chain(blas::get().map(Core::Blas)).collect();
         for core in cores {
             fused_matches_plain(core)?;
         }
@@ -207,26 +263,31 @@ mod tests {
         for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
             let slice = |t: &Tensor, tr: bool| -> Result<Vec<f32>> { Ok(if tr { t.t()?.contiguous()? } else { t.clone() }.flatten_all()?.to_vec1::<f32>()?) };
             let mut c = vec![f32::NAN; m * n];
-            Core::Gemm.sgemm(ta, tb, m, n, k, 0.5, &slice(&a, ta)?, &slice(&b, tb)?, &mut c)?;
+            Core::Gemm { serial: false }.sgemm(ta, tb, m, n, k, 0.5, &slice(&a, ta)?, &slice(&b, tb)?, &mut c)?;
             let err = c.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
             assert!(err < 1e-5, "trans ({ta}, {tb}): max abs error {err}");
         }
-        assert!(Core::Gemm.sgemm(false, false, m, n, k, 1.0, &[0.0; 3], &[0.0; 21], &mut [0.0; 35]).is_err());
+        assert!(Core::Gemm { serial: false }.sgemm(false, false, m, n, k, 1.0, &[0.0; 3], &[0.0; 21], &mut [0.0; 35]).is_err());
         Ok(())
     }
 
     fn fused_matches_plain(core: Core) -> Result<()> {
         let dev = Device::Cpu;
-        let q = Tensor::randn(0f32, 1.0, (2, 4, 5, 8), &dev)?;
-        let k = Tensor::randn(0f32, 1.0, (2, 2, 7, 8), &dev)?;
-        let v = Tensor::randn(0f32, 1.0, (2, 2, 7, 8), &dev)?;
-        // A causal-looking mask for batch 0 and an open one for batch 1.
-        let m: Vec<f32> = (0..2 * 5 * 7).map(|i| if (i / 35) == 0 && (i % 7) > (i / 7) % 5 + 2 { f32::NEG_INFINITY } else { 0.0 }).collect();
-        let mask = Tensor::from_vec(m, (2, 1, 5, 7), &dev)?;
-        let plain = attention_ops(&q, &k, &v, 0.3, Some(&mask), false)?;
-        let got = fused(core, &q, &k, &v, 0.3, Some(&mask))?;
-        let err = (got - plain)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-        assert!(err < 1e-5, "max abs error {err}");
+        // Queries within one block, and over two with a remainder (512 + 88); masks per
+        // batch and per head; grouped K/V throughout.
+        for (s, t, mask_dims) in [(5, 7, (2, 1)), (600, 90, (1, 4)), (600, 90, (2, 4))] {
+            let q = Tensor::randn(0f32, 1.0, (2, 4, s, 8), &dev)?;
+            let k = Tensor::randn(0f32, 1.0, (2, 2, t, 8), &dev)?;
+            let v = Tensor::randn(0f32, 1.0, (2, 2, t, 8), &dev)?;
+            let (mb, mh) = mask_dims;
+            // Every fifth score masked out by a scattered pattern, never a row's first.
+            let m: Vec<f32> = (0..mb * mh * s * t).map(|i| if i % t != 0 && (i * 7919) % 5 == 0 { f32::NEG_INFINITY } else { 0.0 }).collect();
+            let mask = Tensor::from_vec(m, (mb, mh, s, t), &dev)?;
+            let plain = attention_ops(&q, &k, &v, 0.3, Some(&mask), false)?;
+            let got = fused(core, &q, &k, &v, 0.3, Some(&mask))?;
+            let err = (got - plain)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert!(err < 1e-5, "S {s}, T {t}, mask {mask_dims:?}: max abs error {err}");
+        }
         Ok(())
     }
 }
