@@ -144,8 +144,7 @@ impl PanelWeight {
                     // prefetches it into L2, one line per depth, so no block waits on DRAM.
                     let after = (p * NR * k + (k0 + kl) * NR).min(self.data.len());
                     let ahead = &self.data[after..(after + kl * NR).min(self.data.len())];
-                    for r0 in (0..m).step_by(MR) {
-                        let rows = MR.min(m - r0);
+                    for (r0, rows) in row_blocks(m) {
                         let a_blk = &a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows];
                         let prefetch = if r0 == 0 { ahead } else { &[] };
                         // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `kl × rows`,
@@ -168,13 +167,32 @@ struct SendPtr(*mut f32);
 // SAFETY: every task writes its own panels' columns only.
 unsafe impl Sync for SendPtr {}
 
-/// `a [m, k]` as row blocks of up to 6, each depth-major: block `r0` stores
+/// `(first row, rows)` of the row blocks of `m` rows: 6 at a time, except that a remainder of
+/// 1 or 2 is merged with the block before into two of 3–4. A block of `R` rows keeps `2R`
+/// independent accumulators, and FMA's latency (4 cycles, 2 per cycle on Zen 3) needs 8 to
+/// keep the units busy: the lens' 56 rows as 6·8 + 4 + 4 instead of 6·9 + 2.
+fn row_blocks(m: usize) -> impl Iterator<Item = (usize, usize)> {
+    let full = m / MR;
+    let (split, tail) = match m % MR {
+        r @ (1 | 2) if full > 0 => (full - 1, MR + r),
+        r => (full, r),
+    };
+    let halves = if split < full || tail > MR { [tail.div_ceil(2), tail / 2] } else { [tail, 0] };
+    let head = (0..split).map(|b| (b * MR, MR));
+    let tail = halves.into_iter().scan(split * MR, |r0, rows| {
+        let block = (*r0, rows);
+        *r0 += rows;
+        Some(block)
+    });
+    head.chain(tail.filter(|&(_, rows)| rows > 0))
+}
+
+/// `a [m, k]` as row blocks of up to 6 ([`row_blocks`]), each depth-major: block `r0` stores
 /// `a[r0 + i, kk]` at `r0·k + kk·rows + i`, so a kernel reads its rows' values for one depth
 /// side by side.
 fn pack_rows(a: &[f32], m: usize, k: usize) -> Vec<f32> {
     let mut out = vec![0f32; m * k];
-    for r0 in (0..m).step_by(MR) {
-        let rows = MR.min(m - r0);
+    for (r0, rows) in row_blocks(m) {
         let blk = &mut out[r0 * k..(r0 + rows) * k];
         for i in 0..rows {
             for (kk, v) in a[(r0 + i) * k..(r0 + i + 1) * k].iter().enumerate() {
@@ -277,7 +295,7 @@ mod tests {
         }
         // Rows past one block and a remainder, a partial last panel, depths that end
         // within the first pass and one over three passes (the accumulating stores).
-        for (m, n, k) in [(1, 1, 1), (7, 17, 300), (13, 40, 513), (56, 100, 256), (6, 16, 1), (5, 33, 2100)] {
+        for (m, n, k) in [(1, 1, 1), (7, 17, 300), (13, 40, 513), (56, 100, 256), (6, 16, 1), (5, 33, 2100), (8, 20, 64)] {
             let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
             let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
             let got = PanelWeight::pack(&w)?.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
@@ -325,6 +343,24 @@ mod tests {
         unsafe { w.multiply(&a, m, c.as_mut_ptr()) };
         assert_eq!(c, w.forward(&x)?.flatten_all()?.to_vec1::<f32>()?);
         Ok(())
+    }
+
+    /// Row blocks tile `0..m` in order, none over 6 rows, none under 3 once `m ≥ 3`.
+    #[test]
+    fn row_blocks_tile_the_rows_without_small_remainders() {
+        assert_eq!(row_blocks(56).collect::<Vec<_>>(), [(0, 6), (6, 6), (12, 6), (18, 6), (24, 6), (30, 6), (36, 6), (42, 6), (48, 4), (52, 4)]);
+        assert_eq!(row_blocks(7).collect::<Vec<_>>(), [(0, 4), (4, 3)]);
+        assert_eq!(row_blocks(0).count(), 0);
+        for m in 1..200 {
+            let blocks: Vec<_> = row_blocks(m).collect();
+            let mut next = 0;
+            for &(r0, rows) in &blocks {
+                assert_eq!(r0, next, "m {m}: {blocks:?}");
+                assert!(rows <= MR && (rows >= 3 || m < 3), "m {m}: {blocks:?}");
+                next += rows;
+            }
+            assert_eq!(next, m, "m {m}: {blocks:?}");
+        }
     }
 
     #[test]
