@@ -22,6 +22,14 @@ use crate::Result;
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>, f32_softmax: bool) -> Result<Tensor> {
     if let (Ok((b, h, s, hd)), Ok(t)) = (q.dims4(), k.dim(2)) {
         super::count_matmul(2 * b * h * s, t, hd);
+        // Neither path takes empty rows (candle's softmax panics on them): no queries or
+        // no head width is an empty answer; queries over no keys have no softmax at all.
+        if s == 0 || hd == 0 {
+            return Ok(Tensor::zeros((b, h, s, hd), q.dtype(), q.device())?);
+        }
+        if t == 0 {
+            return Err(crate::Error::Config(format!("attention of {s} queries over no keys")));
+        }
     }
     let core = Core::get();
     if fused_applies(q, k, v, mask) {
@@ -249,6 +257,21 @@ mod tests {
         let cores: Vec<Core> = std::iter::once(Core::Gemm { serial: false }).chain(blas::get().map(Core::Blas)).collect();
         for core in cores {
             fused_matches_plain(core)?;
+        }
+        Ok(())
+    }
+
+    /// No queries give an empty answer, queries over no keys an error: never a panic.
+    #[test]
+    fn empty_sequences_do_not_panic() -> Result<()> {
+        let dev = Device::Cpu;
+        for (s, t) in [(0, 5), (3, 0), (0, 0)] {
+            let q = Tensor::zeros((1, 2, s, 8), DType::F32, &dev)?;
+            let kv = Tensor::zeros((1, 2, t, 8), DType::F32, &dev)?;
+            match attention(&q, &kv, &kv, 0.3, None, false) {
+                Ok(out) => assert_eq!((s, out.dims()), (0, &[1, 2, s, 8][..]), "T {t}"),
+                Err(e) => assert!(s > 0 && t == 0 && e.to_string().contains("no keys"), "S {s}, T {t}: {e}"),
+            }
         }
         Ok(())
     }
