@@ -10,9 +10,10 @@
 # BLAS: by default the image carries Intel MKL (from PyPI, ~450 MB of libraries) and serves every
 # CPU Linear and attention through it (VLA_SERVE_BLAS; BENCHMARKS.md: 1.9x -> 1.2x PyTorch's
 # time in f32). `--build-arg BLAS=none` builds a slim image on candle's own GEMM (the server then
-# logs that VLA_SERVE_BLAS could not be loaded and carries on). On AMD EPYC (Zen 3) candle's own
-# GEMM matches or beats MKL in f32 (BENCHMARKS.md, session 5): `-e VLA_SERVE_BLAS=` (empty) keeps
-# the MKL image on candle's kernels (bf16 there was measured through MKL only: 0.10x PyTorch).
+# logs that VLA_SERVE_BLAS could not be loaded and carries on). On AMD EPYC (Zen 3) the default
+# path (candle's GEMM, f32 weights in our AVX2 panels) beats MKL in f32 (BENCHMARKS.md, sessions
+# 5-7): `-e VLA_SERVE_BLAS=` (empty) keeps the MKL image on it (bf16 there was measured through
+# MKL only: 0.10x PyTorch).
 
 FROM rust:1-bookworm AS build
 WORKDIR /src
