@@ -22,6 +22,11 @@ fn run(args: &[&str]) -> Output {
 }
 
 fn predict(extra: &[&str]) -> Output {
+    predict_cmd(extra).output().expect("run vla-serve")
+}
+
+/// The contract's `predict` invocation on the fixture checkpoint, plus `extra`.
+fn predict_cmd(extra: &[&str]) -> Command {
     let tiny = fixtures().join("tiny");
     let p = fixtures().join("obs0_primary.png");
     let w = fixtures().join("obs0_wrist.png");
@@ -32,7 +37,9 @@ fn predict(extra: &[&str]) -> Output {
         "--proprio", "-0.052,0.241,1.187,3.121,-0.094,-0.083,0.0412,-0.0389", "--json", "--no-center-crop",
     ];
     args.extend_from_slice(extra);
-    run(&args)
+    let mut cmd = Command::new(bin());
+    cmd.args(&args);
+    cmd
 }
 
 fn json_of(out: &Output) -> Value {
@@ -87,13 +94,8 @@ fn contract_json_matches_the_reference_with_uaor_off_and_on() {
 fn the_cpu_kernels_give_the_same_answer_to_rounding() {
     let args = ["--gamma", "0.5", "--alpha", "0.05", "--trigger", "entropy", "--trace"];
     let with = |panels: &str| {
-        let mut cmd = Command::new(bin());
+        let mut cmd = predict_cmd(&args);
         cmd.env("VLA_SERVE_PANELS", panels).env("RUST_LOG", "vla_serve=debug").env_remove("VLA_SERVE_BLAS");
-        let tiny = fixtures().join("tiny");
-        let (p, w) = (fixtures().join("obs0_primary.png"), fixtures().join("obs0_wrist.png"));
-        cmd.args(["predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction", "Pick up the black bowl"]);
-        cmd.args(["--image", p.to_str().unwrap(), "--image", w.to_str().unwrap(), "--json", "--no-center-crop"]);
-        cmd.args(["--proprio", "-0.052,0.241,1.187,3.121,-0.094,-0.083,0.0412,-0.0389"]).args(args);
         let out = cmd.output().expect("run vla-serve");
         let want = match panels { "off" => "candle", "head" => "panels-head", _ => "panels" };
         let log = strip_ansi(&String::from_utf8_lossy(&out.stderr));

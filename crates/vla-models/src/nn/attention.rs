@@ -6,10 +6,11 @@
 //! that candle's own matmul runs on.
 
 use candle_core::cpu::kernels::VecOps;
-use candle_core::{CpuStorage, DType, Storage, Tensor};
+use candle_core::{DType, Tensor};
 use rayon::prelude::*;
 
 use super::blas::{self, Blas};
+use super::with_cpu_f32;
 use crate::Result;
 
 /// `softmax(q·kᵀ·scale + mask)·v` per head.
@@ -123,16 +124,6 @@ fn fused_applies(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> b
     all_f32 && shapes && mask.is_none_or(|m| m.rank() == 4)
 }
 
-/// Raw f32 values of a contiguous CPU tensor (copied out of candle's storage lock).
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
-    let t = t.contiguous()?;
-    let (storage, layout) = t.storage_and_layout();
-    let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) = (&*storage, layout.contiguous_offsets()) else {
-        return Err(crate::Error::Config("fused attention: expected contiguous CPU f32".into()));
-    };
-    Ok(f(&data[start..end]))
-}
-
 fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     let ((nb, h, s, hd), (_, hk, t, _)) = (q.dims4()?, k.dims4()?);
     // The mask as one [S, T] block per (batch, head), broadcast by index.
@@ -148,7 +139,7 @@ fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Optio
     };
     let mut out = vec![0f32; nb * h * s * hd];
     let heads = Heads { h, hk, s, t, hd, scale: scale as f32, mask: mask.as_ref().map(|(m, mb, mh)| (m.as_slice(), *mb, *mh)) };
-    with_f32(q, |q| with_f32(k, |k| with_f32(v, |v| match core {
+    with_cpu_f32(q, |q| with_cpu_f32(k, |k| with_cpu_f32(v, |v| match core {
         Core::Gemm { .. } => heads.in_query_blocks(q, k, v, &mut out),
         Core::Blas(_) => heads.one_by_one(core, q, k, v, &mut out),
     })))????;
@@ -174,9 +165,12 @@ struct Heads<'m> {
     mask: Option<(&'m [f32], usize, usize)>,
 }
 
+/// One head's queries, keys, values and mask block.
+type HeadSlices<'a> = (&'a [f32], &'a [f32], &'a [f32], Option<&'a [f32]>);
+
 impl Heads<'_> {
     /// `(q, k, v, mask)` of head `bh` (batch-major), each its own `[S|T, ·]` block.
-    fn head<'a>(&'a self, bh: usize, q: &'a [f32], k: &'a [f32], v: &'a [f32]) -> (&'a [f32], &'a [f32], &'a [f32], Option<&'a [f32]>) {
+    fn head<'a>(&'a self, bh: usize, q: &'a [f32], k: &'a [f32], v: &'a [f32]) -> HeadSlices<'a> {
         let (s, t, hd) = (self.s, self.t, self.hd);
         let (bi, hi) = (bh / self.h, bh % self.h);
         let kvh = bi * self.hk + hi / (self.h / self.hk);

@@ -274,12 +274,9 @@ impl Blas {
         // SAFETY: a non-zero size; null is handled.
         let buf = std::ptr::NonNull::new(unsafe { std::alloc::alloc(layout) }).ok_or_else(|| candle_core::Error::Msg(format!("blas pack: cannot allocate {size} bytes")))?;
         let packed = PackedWeight { blas: self, buf, layout, n, k };
-        let w = w.contiguous()?;
-        let (storage, l) = w.storage_and_layout();
-        let candle_core::Storage::Cpu(CpuStorage::F32(src)) = &*storage else { return Err(candle_core::Error::Msg("blas pack: f32 only".into())) };
         // SAFETY: `src` is the contiguous `[n, k]` weight, `buf` the size MKL asked for,
         // aligned as it recommends; `wᵀ` is op(B) `[K, N]` with ld = K.
-        unsafe { pack(ROW_MAJOR, B_MATRIX, TRANS, g.m, g.n, g.k, 1.0, dense(src, l)?.as_ptr(), g.ldb, buf.as_ptr() as *mut f32) };
+        super::with_cpu_f32(w, |src| unsafe { pack(ROW_MAJOR, B_MATRIX, TRANS, g.m, g.n, g.k, 1.0, src.as_ptr(), g.ldb, buf.as_ptr() as *mut f32) })?;
         Ok(packed)
     }
 }

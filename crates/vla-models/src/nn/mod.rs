@@ -33,6 +33,17 @@ pub fn get(vb: &VarBuilder, shape: &[usize], name: &str) -> Result<Tensor> {
     get_checked(vb, shape, name)
 }
 
+/// `f` on the dense f32 values of a CPU f32 tensor (made contiguous first), borrowed from its
+/// storage: the fused kernels' way in, without candle's copy out.
+pub(crate) fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(data)) => Ok(f(blas::dense(data, layout)?)),
+        _ => Err(candle_core::Error::Msg(format!("needs a CPU f32 tensor, got {:?} on {:?}", t.dtype(), t.device()))),
+    }
+}
+
 /// `Linear` from `weight` `[out, in]` and, when `bias`, `bias` `[out]`.
 pub fn linear_b(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
     let w = get(&vb, &[out, inp], "weight")?;
@@ -80,20 +91,25 @@ fn panels_enabled(head: bool) -> bool {
     }
 }
 
+/// Whether CPU f32 weights of this kind (`head`: the LM head) go into panels: no BLAS loaded,
+/// enabled, and a CPU that runs the kernel.
+fn panels_apply(head: bool) -> bool {
+    blas::get().is_none() && panels_enabled(head) && panels::PanelWeight::supported()
+}
+
 /// The CPU f32 GEMM that checkpoint Linears and the LM head run on, for benchmark reports.
 pub fn f32_kernel() -> &'static str {
-    match (blas::get().is_some(), panels::PanelWeight::supported() && panels_enabled(false), panels_enabled(true)) {
-        (true, _, _) => "blas",
-        (false, true, _) => "panels",
-        (false, false, true) if panels::PanelWeight::supported() => "panels-head",
+    match () {
+        _ if blas::get().is_some() => "blas",
+        _ if panels_apply(false) => "panels",
+        _ if panels_apply(true) => "panels-head",
         _ => "candle",
     }
 }
 
-/// Whether `weight` goes into panels: CPU f32, no BLAS loaded, a CPU that runs the kernel.
+/// Whether `weight` goes into panels: a CPU f32 weight where [`panels_apply`].
 fn takes_panels(weight: &Tensor, head: bool) -> bool {
-    let cpu_f32 = weight.device().is_cpu() && weight.dtype() == DType::F32;
-    cpu_f32 && blas::get().is_none() && panels_enabled(head) && panels::PanelWeight::supported()
+    weight.device().is_cpu() && weight.dtype() == DType::F32 && panels_apply(head)
 }
 
 impl Linear {

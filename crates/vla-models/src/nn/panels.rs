@@ -1,11 +1,13 @@
-//! The LM head re-laid once in 16-column panels for `x · wᵀ` at a few rows (UaOR's logit lens:
-//! 56 action rows through a 32k vocabulary), with an AVX2 + FMA kernel. candle's GEMM packs
-//! the whole `[V, d]` weight on every such call, which holds it to 0.6–0.75 of the cores' peak at
-//! these shapes; here the weight is packed at load, in place of the plain copy, and each call
-//! only packs its few rows. Every output sums its products in the same order whatever the row
+//! An f32 weight (every checkpoint Linear and the LM head) re-laid once in 16-column panels for
+//! `x · wᵀ`, with an AVX2 + FMA kernel. candle's GEMM packs the whole weight on every call,
+//! which costs most at a few rows (UaOR's logit lens: 56 action rows through a 32k vocabulary,
+//! at 0.6–0.75 of the cores' peak; decode steps; action experts); here the weight is packed at
+//! load, in place of the plain copy, and each call only packs its rows. Every output sums its products in the same order whatever the row
 //! count, so a batch's rows equal the same rows run alone, bit for bit.
 
-use candle_core::{CpuStorage, DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor};
+
+use super::with_cpu_f32;
 use rayon::prelude::*;
 
 /// Output columns per panel: two 8-lane registers.
@@ -31,16 +33,7 @@ impl std::fmt::Debug for PanelWeight {
 }
 
 fn err(msg: String) -> candle_core::Error {
-    candle_core::Error::Msg(format!("panel head: {msg}"))
-}
-
-/// The f32 slice of a contiguous CPU tensor.
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> candle_core::Result<R>) -> candle_core::Result<R> {
-    let (storage, l) = t.storage_and_layout();
-    match &*storage {
-        candle_core::Storage::Cpu(CpuStorage::F32(s)) => f(super::blas::dense(s, l)?),
-        _ => Err(err(format!("needs a CPU f32 tensor, got {:?} on {:?}", t.dtype(), t.device()))),
-    }
+    candle_core::Error::Msg(format!("panels: {msg}"))
 }
 
 impl PanelWeight {
@@ -62,9 +55,8 @@ impl PanelWeight {
             return Err(err("this CPU has no AVX2 + FMA".into()));
         }
         let (n, k) = w.dims2()?;
-        let w = w.contiguous()?;
         let mut data = crate::checkpoint::zeroed_f32(n.div_ceil(NR) * NR * k);
-        with_f32(&w, |src| {
+        with_cpu_f32(w, |src| {
             data.par_chunks_mut((NR * k).max(1)).enumerate().for_each(|(p, panel)| {
                 let rows = &src[p * NR * k..((p + 1) * NR).min(n) * k];
                 // Depth blocks of 64: the 4 KiB being written stays in L1 while each of the
@@ -80,7 +72,6 @@ impl PanelWeight {
                     }
                 }
             });
-            Ok(())
         })?;
         Ok(Self { data, n, k })
     }
@@ -109,8 +100,8 @@ impl PanelWeight {
             return Tensor::zeros(out, DType::F32, &Device::Cpu);
         }
         let m = x.elem_count() / k;
-        let x = x.reshape((m, k))?.contiguous()?;
-        let a = with_f32(&x, |a| Ok(pack_rows(a, m, k)))?;
+        let x = x.reshape((m, k))?;
+        let a = with_cpu_f32(&x, |a| pack_rows(a, m, k))?;
         // Not zero-filled: a fresh 7 MB buffer per lens call would cost its page faults and
         // clearing, and every element is stored before it is read.
         let mut c = Vec::<f32>::with_capacity(m * n);
