@@ -156,6 +156,31 @@ fn tokens_actions_entropies_and_decisions_match_the_reference() -> Result<()> {
     Ok(())
 }
 
+/// The opt-in bf16 lens copy of a tied head (read again from `embed_tokens`, since the f32
+/// matrix may sit in panels): the first step's entropies, before any decision can change the
+/// tokens, stay within a hundredth of the f32 reference's.
+#[test]
+fn a_bf16_lens_copy_of_the_tied_head_stays_close() -> Result<()> {
+    let mut policy = load(true)?;
+    policy.decoder_mut().set_lens_dtype(DType::BF16)?;
+    let exp = expected()?;
+    let (mut worst, mut measured) = (0f32, 0);
+    for o in &exp.observations {
+        for case in o.cases.iter().filter(|c| c.include_newline != Some(false)) {
+            let (Some(want), Some(_)) = (&case.steps, &case.uaor) else { continue };
+            let pred = policy.predict(&[(observation(o)?, request(case))])?.pop().context("no prediction")?;
+            let Some(PolicyTrace::Steps { steps }) = pred.trace else { anyhow::bail!("{}: no step trace", case.name) };
+            for (l, w) in steps[0].layers.iter().zip(&want[0].entropy) {
+                worst = worst.max((l.entropy.context("entropy missing")? - w).abs());
+                measured += 1;
+            }
+        }
+    }
+    eprintln!("bf16 lens of the tied head: max |Δentropy| {worst:.2e} over {measured} layers");
+    ensure!(measured > 0 && worst < 1e-2, "bf16 lens: {worst} over {measured}");
+    Ok(())
+}
+
 #[test]
 fn a_perturbed_reference_fails() -> Result<()> {
     let policy = load(true)?;

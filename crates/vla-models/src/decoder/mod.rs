@@ -11,12 +11,12 @@ mod layers;
 mod mask;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Embedding, VarBuilder};
+use candle_nn::VarBuilder;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::nn::Head;
+use crate::nn::{Embedding, Head};
 use uaor::{Controller, Site};
 
 pub use config::{Activation, Arch, DecoderConfig};
@@ -138,7 +138,7 @@ struct LayerCtx {
     real_rows: Vec<Option<Tensor>>,
 }
 
-/// The builder a separate LM head was read from.
+/// The builder the LM head was read from (`lm_head`, or `embed_tokens` when tied).
 #[derive(Clone)]
 struct HeadSource(VarBuilder<'static>);
 
@@ -155,8 +155,8 @@ pub struct Decoder {
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
     lm_head: Option<Arc<Head>>,
-    /// Where a separate head was read, to read it again in another dtype for a lens copy
-    /// (the packed head keeps no plain weight to convert).
+    /// Where the head was read, to read it again in another dtype for a lens copy (a packed
+    /// head keeps no plain weight to convert).
     head_source: Option<HeadSource>,
     /// An opt-in lower-precision copy of the LM head for the logit lens only (the lens is
     /// bound by reading the head once per layer); `None` = the head itself.
@@ -168,7 +168,7 @@ pub struct Decoder {
 
 impl Decoder {
     /// Loads from `vb` at the model root (`embed_tokens`, `layers.N`, `norm`).
-    pub fn new(cfg: &DecoderConfig, vb: VarBuilder, lm_head: LmHead) -> Result<Self> {
+    pub fn new(cfg: &DecoderConfig, vb: VarBuilder<'static>, lm_head: LmHead) -> Result<Self> {
         cfg.validate()?;
         let (d, v) = (cfg.hidden_size, cfg.vocab_size);
         let needs_embed = matches!(lm_head, LmHead::Tied) || vb.contains_tensor("embed_tokens.weight");
@@ -178,17 +178,21 @@ impl Decoder {
             LmHead::Separate(h) => (Some(Arc::new(Head::new(crate::nn::get(h, &[v, d], "weight")?)?)), Some(HeadSource(h.clone()))),
             _ => (None, None),
         };
-        let embed_tokens = if needs_embed {
-            Some(Embedding::new(crate::nn::get(&vb.pp("embed_tokens"), &[v, d], "weight")?, d))
-        } else {
-            None
+        let tied = matches!(lm_head, LmHead::Tied);
+        let embed_tokens = match needs_embed {
+            true => {
+                let weight = crate::nn::get(&vb.pp("embed_tokens"), &[v, d], "weight")?;
+                Some(if tied { Embedding::tied(weight)? } else { Embedding::new(weight)? })
+            }
+            false => None,
         };
+        let head_source = if tied { Some(HeadSource(vb.pp("embed_tokens"))) } else { head_source };
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}"))))
             .collect::<Result<Vec<_>>>()?;
         let norm = RmsNorm::new(d, cfg.rms_norm_eps, cfg.arch()?, vb.pp("norm"))?;
         let lm_head = match lm_head {
-            LmHead::Tied => embed_tokens.as_ref().map(|e| Arc::new(Head::plain(e.embeddings().clone()))),
+            LmHead::Tied => embed_tokens.as_ref().map(|e| Arc::new(e.head())),
             LmHead::Separate(_) => separate,
             LmHead::Absent => None,
         };
@@ -262,10 +266,9 @@ impl Decoder {
             return Ok(());
         }
         let (v, d) = (self.cfg.vocab_size, self.cfg.hidden_size);
-        let weight = match (&self.head_source, &self.embed_tokens) {
-            (Some(h), _) => crate::nn::get(&h.0.clone().set_dtype(dtype), &[v, d], "weight")?,
-            (None, Some(e)) if self.lm_head.is_some() => e.embeddings().to_dtype(dtype)?,
-            _ => return Err(Error::Config("this decoder has no lm_head for a lens copy".into())),
+        let weight = match &self.head_source {
+            Some(h) => crate::nn::get(&h.0.clone().set_dtype(dtype), &[v, d], "weight")?,
+            None => return Err(Error::Config("this decoder has no lm_head for a lens copy".into())),
         };
         self.lens_head = Some(Arc::new(Head::new(weight)?));
         Ok(())

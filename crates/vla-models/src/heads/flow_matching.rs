@@ -60,7 +60,7 @@ pub struct FlowMatchingExpert {
 impl FlowMatchingExpert {
     /// `expert_vb` at the expert's `model` (layers, norm); `heads_vb` where `state_proj`,
     /// `action_in_proj`, `action_time_mlp_{in,out}` and `action_out_proj` live.
-    pub fn new(expert_cfg: &DecoderConfig, cfg: FlowMatchingConfig, expert_vb: VarBuilder, heads_vb: VarBuilder) -> Result<Self> {
+    pub fn new(expert_cfg: &DecoderConfig, cfg: FlowMatchingConfig, expert_vb: VarBuilder<'static>, heads_vb: VarBuilder) -> Result<Self> {
         let width = expert_cfg.hidden_size;
         if width % 2 != 0 {
             return Err(Error::Config(format!("action expert width {width} must be even (sin/cos time embedding)")));

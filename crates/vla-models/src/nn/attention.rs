@@ -126,23 +126,27 @@ fn fused_applies(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> b
 
 fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     let ((nb, h, s, hd), (_, hk, t, _)) = (q.dims4()?, k.dims4()?);
-    // The mask as one [S, T] block per (batch, head), broadcast by index.
-    let mask = match mask {
+    let run = |mask: Option<(&[f32], usize, usize)>| -> Result<Vec<f32>> {
+        let mut out = vec![0f32; nb * h * s * hd];
+        let heads = Heads { h, hk, s, t, hd, scale: scale as f32, mask };
+        with_cpu_f32(q, |q| with_cpu_f32(k, |k| with_cpu_f32(v, |v| match core {
+            Core::Gemm { .. } => heads.in_query_blocks(q, k, v, &mut out),
+            Core::Blas(_) => heads.one_by_one(core, q, k, v, &mut out),
+        })))????;
+        Ok(out)
+    };
+    let out = match mask {
+        // One [S, T] block per (batch, head), broadcast by index; borrowed where the mask
+        // already has that shape (a decoder's), copied only to expand an S or T of 1.
         Some(m) => {
             let (mb, mh, ms, mt) = m.dims4()?;
             if (mb != 1 && mb != nb) || (mh != 1 && mh != h) || (ms != 1 && ms != s) || (mt != 1 && mt != t) {
                 return Err(crate::Error::Config(format!("attention mask {:?} does not broadcast to [{nb}, {h}, {s}, {t}]", m.dims())));
             }
-            Some((m.broadcast_as((mb, mh, s, t))?.contiguous()?.flatten_all()?.to_vec1::<f32>()?, mb, mh))
+            with_cpu_f32(&m.broadcast_as((mb, mh, s, t))?, |m| run(Some((m, mb, mh))))??
         }
-        None => None,
+        None => run(None)?,
     };
-    let mut out = vec![0f32; nb * h * s * hd];
-    let heads = Heads { h, hk, s, t, hd, scale: scale as f32, mask: mask.as_ref().map(|(m, mb, mh)| (m.as_slice(), *mb, *mh)) };
-    with_cpu_f32(q, |q| with_cpu_f32(k, |k| with_cpu_f32(v, |v| match core {
-        Core::Gemm { .. } => heads.in_query_blocks(q, k, v, &mut out),
-        Core::Blas(_) => heads.one_by_one(core, q, k, v, &mut out),
-    })))????;
     Ok(Tensor::from_vec(out, (nb, h, s, hd), q.device())?)
 }
 
@@ -291,15 +295,16 @@ mod tests {
     fn fused_matches_plain(core: Core) -> Result<()> {
         let dev = Device::Cpu;
         // Queries within one block, and over two with a remainder (512 + 88); masks per
-        // batch and per head; grouped K/V throughout.
-        for (s, t, mask_dims) in [(5, 7, (2, 1)), (600, 90, (1, 4)), (600, 90, (2, 4))] {
+        // batch and per head, and one key-padding row broadcast over the queries (copied
+        // out, where the others are borrowed); grouped K/V throughout.
+        for (s, t, mask_dims) in [(5, 7, (2, 1, 5)), (600, 90, (1, 4, 600)), (600, 90, (2, 4, 600)), (600, 90, (2, 1, 1))] {
             let q = Tensor::randn(0f32, 1.0, (2, 4, s, 8), &dev)?;
             let k = Tensor::randn(0f32, 1.0, (2, 2, t, 8), &dev)?;
             let v = Tensor::randn(0f32, 1.0, (2, 2, t, 8), &dev)?;
-            let (mb, mh) = mask_dims;
+            let (mb, mh, ms) = mask_dims;
             // Every fifth score masked out by a scattered pattern, never a row's first.
-            let m: Vec<f32> = (0..mb * mh * s * t).map(|i| if i % t != 0 && (i * 7919) % 5 == 0 { f32::NEG_INFINITY } else { 0.0 }).collect();
-            let mask = Tensor::from_vec(m, (mb, mh, s, t), &dev)?;
+            let m: Vec<f32> = (0..mb * mh * ms * t).map(|i| if i % t != 0 && (i * 7919) % 5 == 0 { f32::NEG_INFINITY } else { 0.0 }).collect();
+            let mask = Tensor::from_vec(m, (mb, mh, ms, t), &dev)?;
             let plain = attention_ops(&q, &k, &v, 0.3, Some(&mask), false)?;
             let got = fused(core, &q, &k, &v, 0.3, Some(&mask))?;
             let err = (got - plain)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;

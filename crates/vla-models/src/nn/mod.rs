@@ -216,6 +216,54 @@ impl Module for Head {
     }
 }
 
+/// A token-embedding matrix. Where it is also the LM head (tied: Qwen2, Gemma) and the head
+/// takes panels, it is kept only in panels and the lookup gathers its rows there: one copy
+/// serves both, and the lens reads a packed head instead of candle re-packing it per call.
+#[derive(Clone, Debug)]
+pub enum Embedding {
+    Plain(candle_nn::Embedding),
+    Panels(std::sync::Arc<panels::PanelWeight>),
+}
+
+impl Embedding {
+    /// A matrix `[vocab, d]` for lookups only.
+    pub fn new(weight: Tensor) -> candle_core::Result<Self> {
+        let d = weight.dims2()?.1;
+        Ok(Self::Plain(candle_nn::Embedding::new(weight, d)))
+    }
+
+    /// A matrix that is also the LM head: in panels where [`takes_panels`] for a head.
+    pub fn tied(weight: Tensor) -> candle_core::Result<Self> {
+        match takes_panels(&weight, true) {
+            true => Ok(Self::Panels(std::sync::Arc::new(panels::PanelWeight::pack(&weight)?))),
+            false => Self::new(weight),
+        }
+    }
+
+    /// The LM head on this matrix, sharing its storage.
+    pub fn head(&self) -> Head {
+        match self {
+            Self::Plain(e) => Head::plain(e.embeddings().clone()),
+            Self::Panels(w) => Head::Linear(Linear { inner: Inner::Panels { w: w.clone(), bias: None } }),
+        }
+    }
+}
+
+impl Module for Embedding {
+    /// `ids [..]` → `[.., d]`.
+    fn forward(&self, ids: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Plain(e) => e.forward(ids),
+            Self::Panels(w) => {
+                let mut dims = ids.dims().to_vec();
+                dims.push(w.dims().1);
+                let rows = w.rows(&ids.flatten_all()?.to_dtype(DType::U32)?.to_vec1::<u32>()?)?;
+                Tensor::from_vec(rows, dims, ids.device())
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -242,6 +290,27 @@ mod tests {
         assert_eq!(y.dims(), &[2, 9, n]);
         // Sums of 300 unit-variance products: f32 rounding is ~1e-5 of their size (~17).
         assert!(max_diff(&y, &want) < 2e-3, "{}", max_diff(&y, &want));
+        Ok(())
+    }
+
+    /// A tied matrix gives the plain lookup and the plain head's logits (to rounding) whether
+    /// it sits in panels or not; ids of any shape keep their shape.
+    #[test]
+    fn a_tied_embedding_serves_lookup_and_head() -> candle_core::Result<()> {
+        let (v, d) = (45, 24);
+        let w = Tensor::randn(0f32, 1.0, (v, d), &Device::Cpu)?;
+        let tied = Embedding::tied(w.clone())?;
+        assert_eq!(matches!(tied, Embedding::Panels(_)), f32_kernel().starts_with("panels"));
+        let ids = Tensor::new(&[[3u32, 44, 16], [0, 31, 3]], &Device::Cpu)?;
+        let want = candle_nn::Embedding::new(w.clone(), d).forward(&ids)?;
+        let got = tied.forward(&ids)?;
+        assert_eq!(got.dims(), &[2, 3, d]);
+        assert_eq!(max_diff(&got, &want), 0.0);
+        let x = Tensor::randn(0f32, 1.0, (5, d), &Device::Cpu)?;
+        let logits = tied.head().forward(&x)?;
+        assert_eq!(logits.dims(), &[5, v]);
+        assert!(max_diff(&logits, &x.matmul(&w.t()?)?) < 1e-4);
+        assert!(tied.forward(&Tensor::new(&[45u32], &Device::Cpu)?).is_err());
         Ok(())
     }
 

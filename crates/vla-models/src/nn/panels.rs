@@ -85,6 +85,22 @@ impl PanelWeight {
         (self.n, self.k)
     }
 
+    /// Rows `ids` of `w`, `[len · K]` row-major: an embedding lookup on a matrix kept only in
+    /// panels (a tied LM head). Row `r` is column `r % 16` of panel `r / 16`, one value in 16.
+    pub fn rows(&self, ids: &[u32]) -> candle_core::Result<Vec<f32>> {
+        let (n, k) = (self.n, self.k);
+        let mut out = Vec::with_capacity(ids.len() * k);
+        for &r in ids {
+            let r = r as usize;
+            if r >= n {
+                return Err(err(format!("row {r} of a [{n}, {k}] weight")));
+            }
+            let panel = &self.data[(r / NR) * NR * k..(r / NR + 1) * NR * k];
+            out.extend(panel.iter().skip(r % NR).step_by(NR));
+        }
+        Ok(out)
+    }
+
     /// `x [.., K] · wᵀ` → `[.., N]`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (n, k) = (self.n, self.k);
@@ -277,6 +293,25 @@ mod tests {
     /// `x · wᵀ` in f64, the truth the f32 kernels round from.
     fn reference(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f64> {
         (0..m * n).map(|o| (0..k).map(|kk| x[(o / n) * k + kk] as f64 * w[(o % n) * k + kk] as f64).sum()).collect()
+    }
+
+    /// A row gathered from the panels is the weight's row, bit for bit, in every panel
+    /// position (the partial last panel included); a row past the end is an error.
+    #[test]
+    fn rows_gather_the_weights_rows() -> candle_core::Result<()> {
+        if !PanelWeight::supported() {
+            return Ok(());
+        }
+        let (n, k) = (37, 70);
+        let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
+        let packed = PanelWeight::pack(&w)?;
+        let ids: Vec<u32> = vec![0, 15, 16, 36, 5, 5, 31, 32];
+        let got = packed.rows(&ids)?;
+        let want = w.index_select(&Tensor::new(ids.as_slice(), &Device::Cpu)?, 0)?.flatten_all()?.to_vec1::<f32>()?;
+        assert_eq!(got, want);
+        assert!(packed.rows(&[37]).is_err());
+        assert!(packed.rows(&[]).map(|r| r.is_empty())?);
+        Ok(())
     }
 
     #[test]
