@@ -140,6 +140,7 @@ impl PanelWeight {
         let tasks = (rayon::current_num_threads() * 8).clamp(1, panels.max(1));
         let per = panels.div_ceil(tasks);
         let c_ptr = SendPtr(c);
+        let nblocks = row_blocks(m).count().max(1);
         (0..tasks).into_par_iter().for_each(|t| {
             let c_ptr = &c_ptr;
             for p in t * per..((t + 1) * per).min(panels) {
@@ -147,13 +148,18 @@ impl PanelWeight {
                 let panel = &self.data[p * NR * k..(p + 1) * NR * k];
                 for k0 in (0..k).step_by(KC) {
                     let kl = KC.min(k - k0);
-                    // The next depth pass (or panel) follows in memory: the first row block
-                    // prefetches it into L2, one line per depth, so no block waits on DRAM.
+                    // The next depth pass (or panel) follows in memory: the row blocks
+                    // prefetch it into L2, each its share of the lines spread over its
+                    // depths, so no block waits on DRAM. All of it from the first block asked
+                    // for 64 B every few cycles: the lens ran at 149 against 177 GFLOP/s
+                    // (median of best-of-30, 56 × 1024 × 32064; 161 vs 174 at d 4096).
                     let after = (p * NR * k + (k0 + kl) * NR).min(self.data.len());
                     let ahead = &self.data[after..(after + kl * NR).min(self.data.len())];
-                    for (r0, rows) in row_blocks(m) {
+                    let lines = ahead.len() / NR;
+                    let per = lines.div_ceil(nblocks);
+                    for (bi, (r0, rows)) in row_blocks(m).enumerate() {
                         let a_blk = &a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows];
-                        let prefetch = if r0 == 0 { ahead } else { &[] };
+                        let prefetch = &ahead[(bi * per).min(lines) * NR..((bi + 1) * per).min(lines) * NR];
                         // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `kl × rows`,
                         // the panel slice `kl × 16`; task `t` alone writes columns
                         // `[16p, 16p + cols)` of rows `[r0, r0 + rows)` of `c` (`m × n`).
@@ -219,7 +225,8 @@ struct Tile<'a> {
     a: &'a [f32],
     /// `kl × 16`, depth-major.
     b: &'a [f32],
-    /// Panel data to pull into L2, one 16-value line per depth (may be empty).
+    /// Panel data to pull into L2, its 16-value lines spread evenly over the depths (may be
+    /// empty).
     prefetch: &'a [f32],
     /// The `rows × cols` output block, row stride `ldc`.
     c: *mut f32,
@@ -265,13 +272,19 @@ unsafe fn kernel<const R: usize>(t: Tile) {
             si[1] = _mm256_fmadd_ps(av, b1, si[1]);
         }
     };
-    let ahead = (t.prefetch.len() / NR).min(kl);
-    for kk in 0..ahead {
-        _mm_prefetch::<_MM_HINT_T1>(t.prefetch.as_ptr().add(kk * NR) as *const i8);
-        step(&mut s, kk);
+    let lines = (t.prefetch.len() / NR).min(kl);
+    let every = if lines > 0 { kl / lines } else { 0 };
+    let mut kk = 0;
+    for line in 0..lines {
+        _mm_prefetch::<_MM_HINT_T1>(t.prefetch.as_ptr().add(line * NR) as *const i8);
+        for _ in 0..every {
+            step(&mut s, kk);
+            kk += 1;
+        }
     }
-    for kk in ahead..kl {
+    while kk < kl {
         step(&mut s, kk);
+        kk += 1;
     }
     for (i, si) in s.iter().enumerate() {
         let mut tile = [0f32; NR];
