@@ -20,44 +20,102 @@ pub fn normalized_topk_entropy(logits: &[f32], k: usize) -> f32 {
     entropy_of(&top_k(logits, k)) / (k as f64).ln() as f32
 }
 
-/// The `k` largest logits (NaN as `-inf`), in no order. Exact: a threshold taken from a strided
-/// sample keeps a small candidate set that provably holds the top `k` whenever at least `k`
-/// values pass it; otherwise it falls back to a selection over the whole row. A 32k-vocab row
-/// then costs one compare pass instead of a selection over a copy of the row.
+/// Values per block of [`top_k`]'s prefilter.
+const BLOCK: usize = 16;
+
+/// The `k` largest logits (NaN as `-inf`), in no order. Exact: with `t` the `k`-th largest
+/// of the row's 16-value block maxima, `k` blocks hold a value `≥ t`, so the `k` largest are
+/// all `≥ t` and lie in the blocks whose maximum is `≥ t` (about `k` of a 32k row's 2004);
+/// only those are scanned again. Rows of under `k` blocks, or with no finite-or-`+inf` `t`,
+/// take a plain selection over the row.
 fn top_k(logits: &[f32], k: usize) -> Vec<f32> {
-    const STRIDE: usize = 16;
-    let clean = |v: f32| if v.is_nan() { f32::NEG_INFINITY } else { v };
-    // A sample of n/16 values whose (k/16 · 2)-th largest sits, for any row, near the
-    // k/8-th… k-th largest of the row; a miss only costs the fallback.
-    let mut sample: Vec<f32> = logits.iter().step_by(STRIDE).map(|&v| clean(v)).collect();
-    let want = (2 * k / STRIDE).max(1);
-    if logits.len() >= 4 * k && sample.len() > want {
-        sample.select_nth_unstable_by(want - 1, |a, b| b.total_cmp(a));
-        let threshold = sample[want - 1];
-        if threshold > f32::NEG_INFINITY {
-            // 16 values at a time: a branch-free test per block (it vectorizes) and the few
-            // blocks holding a candidate filtered one by one. NaN fails every `>=`.
-            let mut cand = Vec::with_capacity(4 * k);
-            for block in logits.chunks(16) {
-                if block.iter().fold(false, |any, &v| any | (v >= threshold)) {
-                    cand.extend(block.iter().copied().filter(|&v| v >= threshold));
-                }
+    let maxima: Vec<f32> = logits.chunks(BLOCK).map(block_max).collect();
+    if maxima.len() >= k && k > 0 {
+        let mut order: Vec<i32> = maxima.iter().map(|&v| order_key(v)).collect();
+        order.select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
+        let t = from_order_key(order[k - 1]);
+        if t > f32::NEG_INFINITY {
+            // The blocks to scan, compacted without a branch per block (1 in 8 passes, at
+            // random: a branch mispredicted most of them).
+            let mut blocks = vec![0u32; maxima.len()];
+            let mut n = 0;
+            for (b, &m) in maxima.iter().enumerate() {
+                blocks[n] = b as u32;
+                n += (m >= t) as usize;
             }
-            if cand.len() >= k {
-                if cand.len() > k {
-                    cand.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
-                    cand.truncate(k);
-                }
-                return cand;
+            let mut cand = Vec::with_capacity(2 * k);
+            for &b in &blocks[..n] {
+                push_at_least(&logits[b as usize * BLOCK..((b as usize + 1) * BLOCK).min(logits.len())], t, &mut cand);
             }
+            if cand.len() > k {
+                cand.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+                cand.truncate(k);
+            }
+            return cand;
         }
     }
-    let mut top: Vec<f32> = logits.iter().map(|&v| clean(v)).collect();
+    let mut top: Vec<f32> = logits.iter().map(|&v| if v.is_nan() { f32::NEG_INFINITY } else { v }).collect();
     if k < top.len() {
         top.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
         top.truncate(k);
     }
     top
+}
+
+/// `v`'s bits as an `i32` in `f32::total_cmp` order, so a selection compares integers.
+fn order_key(v: f32) -> i32 {
+    let b = v.to_bits() as i32;
+    b ^ (((b >> 31) as u32) >> 1) as i32
+}
+
+fn from_order_key(key: i32) -> f32 {
+    f32::from_bits((key ^ (((key >> 31) as u32) >> 1) as i32) as u32)
+}
+
+/// Appends the values of `block` that are `>= t` (never NaN), in order.
+#[inline]
+fn push_at_least(block: &[f32], t: f32, out: &mut Vec<f32>) {
+    #[cfg(target_arch = "x86_64")]
+    if block.len() == BLOCK {
+        use std::arch::x86_64::*;
+        // SAFETY: SSE2 is part of x86-64; `block` holds 16 values, and every set bit of
+        // `mask` is an index below 16. An ordered `>=` is false for NaN.
+        unsafe {
+            let (p, tv) = (block.as_ptr(), _mm_set1_ps(t));
+            let mut mask = 0u32;
+            for i in 0..4 {
+                mask |= (_mm_movemask_ps(_mm_cmpge_ps(_mm_loadu_ps(p.add(4 * i)), tv)) as u32) << (4 * i);
+            }
+            while mask != 0 {
+                out.push(*block.get_unchecked(mask.trailing_zeros() as usize));
+                mask &= mask - 1;
+            }
+            return;
+        }
+    }
+    out.extend(block.iter().copied().filter(|&v| v >= t));
+}
+
+/// The largest value of `block`, NaN ignored (`-inf` when nothing else is there).
+#[inline]
+fn block_max(block: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if block.len() == BLOCK {
+        use std::arch::x86_64::*;
+        // SAFETY: SSE2 is part of x86-64; `block` holds 16 values. `max(v, m)` returns `m`
+        // where `v` is NaN, and `m` starts at -inf, so no NaN ever enters `m`.
+        unsafe {
+            let p = block.as_ptr();
+            let mut m = _mm_set1_ps(f32::NEG_INFINITY);
+            for i in 0..4 {
+                m = _mm_max_ps(_mm_loadu_ps(p.add(4 * i)), m);
+            }
+            m = _mm_max_ps(_mm_movehl_ps(m, m), m);
+            m = _mm_max_ps(_mm_shuffle_ps::<0b01>(m, m), m);
+            return _mm_cvtss_f32(m);
+        }
+    }
+    block.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m })
 }
 
 /// Unnormalized entropy (nats) of `softmax(values)`, computed in f64.
@@ -156,7 +214,8 @@ mod tests {
     }
 
     /// The prefiltered selection against a plain full sort, on rows that hit both paths:
-    /// spread values, heavy ties at the threshold, a few huge values, NaN and ±inf.
+    /// spread values, heavy ties at the threshold, a few huge values, NaN and ±inf, NaN in
+    /// every block.
     #[test]
     fn top_k_equals_a_full_sort() {
         let mut state = 12345u64;
@@ -164,10 +223,11 @@ mod tests {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (state >> 40) as f32 / (1u64 << 24) as f32
         };
-        for case in 0..40 {
+        for case in 0..48 {
             let n = [300, 1000, 4099, 32064][case % 4];
             let mut row: Vec<f32> = (0..n).map(|_| next() * 20.0 - 10.0).collect();
-            match case % 5 {
+            match case % 6 {
+                5 => row.iter_mut().step_by(3).for_each(|v| *v = f32::NAN), // NaN in every block
                 1 => row.iter_mut().for_each(|v| *v = (*v).round()), // ties everywhere
                 2 => row.iter_mut().take(300).for_each(|v| *v += 1e3), // top block at the start
                 3 => {
