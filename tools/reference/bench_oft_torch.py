@@ -10,6 +10,9 @@
 --gamma/--device and parses the JSON lines on stdout (everything else goes to stderr). With `--device cuda:N`
 the modules and every tensor of the forward live on that GPU (the uint8 images are uploaded, then normalized
 there), and every timer read waits for the GPU; `load_s` then includes the CUDA context start-up.
+With `--lockstep` (what `bench oft --torch` uses) the timed rounds run one at a time on the caller's
+signal, each right after the caller's own round of the same configurations, so that both sides see the
+same machine speed; the caller then compares round by round.
 
 Workload (the same observation as crates/vla-serve/src/bench_oft.rs): 2 uint8 224x224 images from the same
 seeded LCG (so the pixels are identical to the Rust benchmark's), the 8-D proprio
@@ -142,6 +145,14 @@ def main():
     ap.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated subset of {CONFIGS}")
     ap.add_argument("--seed", type=int, default=7, help="LCG seed of the images (7 = the Rust benchmark's)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda:N: where the modules and every tensor live")
+    ap.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="after the warm-up print {\"ready\": true}, then time one forward of every config per "
+        "`go` line read on stdin, printing {\"round\": i, \"times\": {config: s}} each; EOF ends the rounds "
+        "(--iters is ignored). A caller interleaves its own rounds with these, so that a drift of the "
+        "machine's speed hits both sides alike",
+    )
     args = ap.parse_args()
     device, sync = setup_device(args.device)
     configs = [c for c in args.configs.split(",") if c]
@@ -182,30 +193,57 @@ def main():
         flush=True,
     )
 
-    base = None
-    for name in configs:
+    def uaor_of(name):
         if name == "off":
-            ucfg, lens = None, "actions"
-        elif name == "all":
-            ucfg, lens = UaorConfig(gamma=args.gamma, alpha=args.alpha, trigger="all"), "actions"
-        else:
-            ucfg = UaorConfig(gamma=args.gamma, alpha=args.alpha, trigger="entropy")
-            lens = "full" if name == "entropy_full_lens" else "actions"
+            return None, "actions"
+        if name == "all":
+            return UaorConfig(gamma=args.gamma, alpha=args.alpha, trigger="all"), "actions"
+        ucfg = UaorConfig(gamma=args.gamma, alpha=args.alpha, trigger="entropy")
+        return ucfg, "full" if name == "entropy_full_lens" else "actions"
 
+    # per config: its settings, the reference's own answer, times, stages, the last result
+    runs = {}
+
+    def timed(name, keep):
+        nonlocal all_finite
+        r = runs[name]
+        res, dt, st = staged_forward(ref, obs, r["ucfg"], r["lens"], sync)
+        ok = finite(res)
+        all_finite &= ok
+        if not ok:
+            print(f"{name}: non-finite output", file=sys.stderr)
+        r["res"] = res
+        if keep:
+            r["times"].append(dt)
+            r["stages"].append(st)
+        return dt
+
+    for name in configs:
+        ucfg, lens = uaor_of(name)
         # the reference's own predict, once (doubles as the first warmup); the staged forward must match it
         want = ref.predict(obs["images"], obs["proprio"], obs["instruction"], uaor=ucfg, lens_mode=lens)
-        times, stages, res = [], [], None
-        for i in range(max(args.warmup - 1, 0) + args.iters):
-            res, dt, st = staged_forward(ref, obs, ucfg, lens, sync)
-            ok = finite(res)
-            all_finite &= ok
-            if not ok:
-                print(f"{name}: non-finite output (iteration {i})", file=sys.stderr)
-            if i >= max(args.warmup - 1, 0):
-                times.append(dt)
-                stages.append(st)
-        assert np.array_equal(res["actions"], want["actions"]), f"{name}: staged forward != OpenVLAOFTRef.predict"
-        assert res["injected"] == want["injected"], name
+        runs[name] = {"ucfg": ucfg, "lens": lens, "want": want, "times": [], "stages": [], "res": None}
+        for _ in range(max(args.warmup - 1, 0)):
+            timed(name, False)
+        if not args.lockstep:
+            for _ in range(args.iters):
+                timed(name, True)
+
+    if args.lockstep:
+        print(json.dumps({"ready": True}), flush=True)
+        for i, line in enumerate(sys.stdin):
+            if line.strip() != "go":
+                break
+            print(json.dumps({"round": i, "times": {name: round(timed(name, True), 4) for name in configs}}), flush=True)
+
+    base = None
+    for name in configs:
+        r = runs[name]
+        res, times, stages, ucfg, lens = r["res"], r["times"], r["stages"], r["ucfg"], r["lens"]
+        if not times:
+            continue
+        assert np.array_equal(res["actions"], r["want"]["actions"]), f"{name}: staged forward != OpenVLAOFTRef.predict"
+        assert res["injected"] == r["want"]["injected"], name
 
         med = statistics.median(times)
         if name == "off":
@@ -215,7 +253,7 @@ def main():
             **common,
             "median_s": round(med, 4),
             "min_s": round(min(times), 4),
-            "iters": args.iters,
+            "iters": len(times),
             "injected_layers": int(sum(res["injected"])) if res["injected"] is not None else 0,
             "seq_len": res["L"],
             "layers": ref.dec.L,

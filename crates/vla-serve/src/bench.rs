@@ -151,35 +151,77 @@ fn time_config(w: &Workload, params: Option<Params>, a: &BenchArgs) -> anyhow::R
 
 /// Runs a `tools/reference` timing script with the shared flags; its JSON lines.
 pub(crate) fn torch_baseline(script: &str, dir: &Path, a: &BenchArgs, extra: &[String]) -> anyhow::Result<Vec<Value>> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference").join(script);
-    let out = Command::new("python3")
-        .arg(&script)
-        .args(["--checkpoint", &dir.display().to_string(), "--dtype", &a.dtype_name(), "--threads", &a.threads.to_string()])
-        .args(["--iters", &a.iters.to_string(), "--warmup", &a.warmup.to_string(), "--gamma", &a.gamma.to_string()])
-        .args(["--device", &a.torch_device()?])
-        .args(extra)
-        .output()
-        .context("running python3 (torch baseline)")?;
+    let out = torch_command(script, dir, a)?.args(extra).output().context("running python3 (torch baseline)")?;
     anyhow::ensure!(out.status.success(), "torch baseline failed: {}", String::from_utf8_lossy(&out.stderr));
     Ok(String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
 }
 
-/// The baseline timed again after our side, merged per config: `median_s` becomes the mean
-/// of the two runs' medians (`torch_before_s` / `torch_after_s` kept), so a drift of this
-/// VM's speed during the minutes between them biases neither side.
-pub(crate) fn bracket(before: Vec<Value>, after: &[Value]) -> Vec<Value> {
-    before
-        .into_iter()
-        .map(|mut r| {
-            let later = after.iter().find(|l| l["config"] == r["config"]).and_then(|l| l["median_s"].as_f64());
-            if let (Some(first), Some(second), Some(o)) = (r["median_s"].as_f64(), later, r.as_object_mut()) {
-                o.insert("torch_before_s".into(), json!(first));
-                o.insert("torch_after_s".into(), json!(second));
-                o.insert("median_s".into(), json!(((first + second) / 2.0 * 1e4).round() / 1e4));
+/// The PyTorch reference as a child timing one round of its configurations per [`Self::round`]
+/// (`--lockstep`), each run right after ours, so that this VM's drift (up to 2× within a
+/// command) moves both sides alike and ratios can be taken round by round.
+pub(crate) struct TorchLockstep {
+    child: std::process::Child,
+    stdin: Option<std::process::ChildStdin>,
+    lines: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
+}
+
+impl TorchLockstep {
+    /// Starts the script, which loads and warms up; returns it with the lines it printed
+    /// before it was ready (its cold start).
+    pub(crate) fn start(script: &str, dir: &Path, a: &BenchArgs) -> anyhow::Result<(Self, Vec<Value>)> {
+        use std::io::BufRead;
+        use std::process::Stdio;
+        let mut child = torch_command(script, dir, a)?.arg("--lockstep").stdin(Stdio::piped()).stdout(Stdio::piped()).spawn().context("running python3 (torch baseline)")?;
+        let (stdin, stdout) = (child.stdin.take(), child.stdout.take().context("torch baseline: no stdout")?);
+        let mut me = Self { child, stdin, lines: std::io::BufReader::new(stdout).lines() };
+        let mut before = Vec::new();
+        loop {
+            let v = me.next_json()?;
+            if v["ready"] == true {
+                return Ok((me, before));
             }
-            r
-        })
-        .collect()
+            before.push(v);
+        }
+    }
+
+    fn next_json(&mut self) -> anyhow::Result<Value> {
+        loop {
+            let line = self.lines.next().context("torch baseline ended early")??;
+            if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                return Ok(v);
+            }
+        }
+    }
+
+    /// One timed round: seconds per config.
+    pub(crate) fn round(&mut self) -> anyhow::Result<serde_json::Map<String, Value>> {
+        use std::io::Write;
+        let stdin = self.stdin.as_mut().context("torch baseline: stdin closed")?;
+        writeln!(stdin, "go")?;
+        stdin.flush()?;
+        match self.next_json()?.get("times") {
+            Some(Value::Object(t)) => Ok(t.clone()),
+            _ => anyhow::bail!("torch baseline: a round without times"),
+        }
+    }
+
+    /// Ends the rounds; the per-config records over them.
+    pub(crate) fn finish(mut self) -> anyhow::Result<Vec<Value>> {
+        drop(self.stdin.take());
+        let rest: Vec<Value> = self.lines.by_ref().map_while(|l| l.ok()).filter_map(|l| serde_json::from_str(&l).ok()).collect();
+        anyhow::ensure!(self.child.wait()?.success(), "torch baseline failed (its stderr is above)");
+        Ok(rest)
+    }
+}
+
+fn torch_command(script: &str, dir: &Path, a: &BenchArgs) -> anyhow::Result<Command> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/reference").join(script);
+    let mut c = Command::new("python3");
+    c.arg(&script)
+        .args(["--checkpoint", &dir.display().to_string(), "--dtype", &a.dtype_name(), "--threads", &a.threads.to_string()])
+        .args(["--iters", &a.iters.to_string(), "--warmup", &a.warmup.to_string(), "--gamma", &a.gamma.to_string()])
+        .args(["--device", &a.torch_device()?]);
+    Ok(c)
 }
 
 impl BenchArgs {
@@ -230,13 +272,6 @@ pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: u
         "injected_layers": injected, "median_s": round(med, 1e4), "overhead_vs_off": round(med / base - 1.0, 1e4),
         "torch_median_s": pt, "ratio_to_torch": pt.map(|p| round(med / p, 1e3)),
     });
-    if let (Some(obj), Some(r)) = (rec.as_object_mut(), row) {
-        for k in ["torch_before_s", "torch_after_s"] {
-            if let Some(v) = r.get(k) {
-                obj.insert(k.into(), v.clone());
-            }
-        }
-    }
     if let (Some(obj), Value::Object(more)) = (rec.as_object_mut(), extra) {
         obj.extend(more);
     }
@@ -305,4 +340,56 @@ fn bench_decoder(a: BenchArgs) -> anyhow::Result<()> {
         report(&a, name, med, base_s, injected, &torch, with_flops(shape.clone(), flops, med, probe));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        bench: BenchArgs,
+    }
+
+    /// A stand-in for the torch script (python3 without torch; the path is absolute, so it
+    /// replaces `tools/reference`): the lines before `ready`, one `times` per `go`, the
+    /// records after EOF, and a child that ends before it is ready is an error, not a hang.
+    #[test]
+    fn torch_lockstep_speaks_the_scripts_protocol() -> anyhow::Result<()> {
+        if Command::new("python3").arg("--version").output().is_err() {
+            eprintln!("notice: no python3; skipping the lockstep protocol test");
+            return Ok(());
+        }
+        let dir = tempfile::tempdir()?;
+        let fake = dir.path().join("fake_torch.py");
+        std::fs::write(
+            &fake,
+            r#"import json, sys
+print("not json")
+print(json.dumps({"config": "cold_start", "median_s": 1.5}), flush=True)
+print(json.dumps({"ready": True}), flush=True)
+n = 0
+for i, line in enumerate(sys.stdin):
+    if line.strip() != "go":
+        break
+    n += 1
+    print(json.dumps({"round": i, "times": {"off": 0.5 + i}}), flush=True)
+print(json.dumps({"config": "off", "median_s": 0.5, "iters": n}), flush=True)
+"#,
+        )?;
+        let a = Cli::try_parse_from(["bench", "oft"])?.bench;
+        let (mut t, before) = TorchLockstep::start(&fake.display().to_string(), dir.path(), &a)?;
+        assert_eq!(before, vec![json!({"config": "cold_start", "median_s": 1.5})]);
+        assert_eq!(t.round()?.get("off"), Some(&json!(0.5)));
+        assert_eq!(t.round()?.get("off"), Some(&json!(1.5)));
+        assert_eq!(t.finish()?, vec![json!({"config": "off", "median_s": 0.5, "iters": 2})]);
+
+        let dead = dir.path().join("dead_torch.py");
+        std::fs::write(&dead, "import sys\nsys.exit(3)\n")?;
+        let err = TorchLockstep::start(&dead.display().to_string(), dir.path(), &a).err().map(|e| e.to_string());
+        assert_eq!(err.as_deref(), Some("torch baseline ended early"));
+        Ok(())
+    }
 }

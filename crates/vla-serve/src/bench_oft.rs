@@ -8,7 +8,7 @@ use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::bench::{apply_lens_dtype, default_checkpoint, median, noise_images, report, torch_baseline, with_flops, BenchArgs};
+use crate::bench::{apply_lens_dtype, default_checkpoint, median, noise_images, report, with_flops, BenchArgs, TorchLockstep};
 
 fn observation() -> anyhow::Result<Observation> {
     Ok(Observation {
@@ -58,8 +58,15 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         tracing::info!(dir = %dir.display(), "synthesizing the bench OpenVLA-OFT checkpoint");
         synth::openvla_oft::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
     }
-    let baseline = || if a.torch { torch_baseline("bench_oft_torch.py", &dir, a, &[]) } else { Ok(Vec::new()) };
-    let before = baseline()?;
+    // PyTorch loads and warms up first (its cold start then finds the page cache as ours does),
+    // then times each round right after ours.
+    let (mut torch_rounds, before) = match a.torch {
+        true => {
+            let (t, cold) = TorchLockstep::start("bench_oft_torch.py", &dir, a)?;
+            (Some(t), cold)
+        }
+        false => (None, Vec::new()),
+    };
     let obs = observation()?;
     let rss_before = crate::bench::rss_mb("VmRSS");
     let t0 = Instant::now();
@@ -85,6 +92,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let mut times = vec![Vec::new(); configs.len()];
     let mut in_forward = vec![Vec::new(); configs.len()];
     let (mut inj, mut flops, mut rates) = (vec![0; configs.len()], vec![0; configs.len()], Vec::new());
+    let mut torch_times = Vec::new();
     for round in 0..a.warmup + a.iters {
         let rate = probe.once()?;
         for (c, (_, opts)) in configs.iter().enumerate() {
@@ -99,6 +107,9 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         }
         if round >= a.warmup {
             rates.push(rate);
+            if let Some(t) = torch_rounds.as_mut() {
+                torch_times.push(t.round()?);
+            }
         }
     }
     let probe = median(rates);
@@ -109,13 +120,22 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         (Some(off), Some(ent)) if !off.is_empty() => Some(median(ent.iter().zip(off).map(|(e, o)| e - o).collect())),
         _ => None,
     };
+    // Ours over PyTorch's per round, then the median: the drift cancels within a round.
+    let paired_ratio = |c: usize, name: &str| {
+        let r: Vec<f64> = times[c].iter().zip(&torch_times).filter_map(|(o, t)| Some(o / t.get(name)?.as_f64()?)).collect();
+        (!r.is_empty()).then(|| (median(r) * 1e3).round() / 1e3)
+    };
+    let paired_ratios: Vec<_> = configs.iter().enumerate().map(|(c, (name, _))| paired_ratio(c, name)).collect();
     let rows: Vec<_> = configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c], median(in_forward[c].clone()))).collect();
     drop(policy);
-    let torch = crate::bench::bracket(before, &baseline()?);
+    let torch = match torch_rounds {
+        Some(t) => before.into_iter().chain(t.finish()?).collect(),
+        None => Vec::new(),
+    };
     report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
     let (base_s, base_flops) = rows.first().map_or((0.0, 0), |r| (r.1, r.3));
-    for (name, med, inj, flops, uaor_s) in rows {
-        let mut extra = with_flops(json!({"layers": layers}), flops, med, probe);
+    for ((name, med, inj, flops, uaor_s), paired_ratio) in rows.into_iter().zip(paired_ratios) {
+        let mut extra = with_flops(json!({"layers": layers, "ratio_to_torch_paired": paired_ratio}), flops, med, probe);
         if name == "entropy" {
             extra = with_lens_bound(extra, paired.unwrap_or(med - base_s), flops.saturating_sub(base_flops), probe, bandwidth, &torch);
             if let Some(o) = extra.as_object_mut() {
