@@ -171,14 +171,19 @@ impl Decoder {
     pub fn new(cfg: &DecoderConfig, vb: VarBuilder<'static>, lm_head: LmHead) -> Result<Self> {
         cfg.validate()?;
         let (d, v) = (cfg.hidden_size, cfg.vocab_size);
-        let needs_embed = matches!(lm_head, LmHead::Tied) || vb.contains_tensor("embed_tokens.weight");
+        let tied = matches!(lm_head, LmHead::Tied);
+        let needs_embed = tied || vb.contains_tensor("embed_tokens.weight");
         // A separate head first: packing it needs the plain copy beside the packed one for a
         // moment, which then stays below the peak of the loaded model.
-        let (separate, head_source) = match &lm_head {
-            LmHead::Separate(h) => (Some(Arc::new(Head::new(crate::nn::get(h, &[v, d], "weight")?)?)), Some(HeadSource(h.clone()))),
-            _ => (None, None),
+        let separate = match &lm_head {
+            LmHead::Separate(h) => Some(Arc::new(Head::new(crate::nn::get(h, &[v, d], "weight")?)?)),
+            _ => None,
         };
-        let tied = matches!(lm_head, LmHead::Tied);
+        let head_source = match &lm_head {
+            LmHead::Separate(h) => Some(HeadSource(h.clone())),
+            LmHead::Tied => Some(HeadSource(vb.pp("embed_tokens"))),
+            LmHead::Absent => None,
+        };
         let embed_tokens = match needs_embed {
             true => {
                 let weight = crate::nn::get(&vb.pp("embed_tokens"), &[v, d], "weight")?;
@@ -186,7 +191,6 @@ impl Decoder {
             }
             false => None,
         };
-        let head_source = if tied { Some(HeadSource(vb.pp("embed_tokens"))) } else { head_source };
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}"))))
             .collect::<Result<Vec<_>>>()?;

@@ -2,8 +2,9 @@
 //! `x · wᵀ`, with an AVX2 + FMA kernel. candle's GEMM packs the whole weight on every call,
 //! which costs most at a few rows (UaOR's logit lens: 56 action rows through a 32k vocabulary,
 //! at 0.6–0.75 of the cores' peak; decode steps; action experts); here the weight is packed at
-//! load, in place of the plain copy, and each call only packs its rows. Every output sums its products in the same order whatever the row
-//! count, so a batch's rows equal the same rows run alone, bit for bit.
+//! load, in place of the plain copy, and each call only packs its rows. Every output sums its
+//! products in the same order whatever the row count, so a batch's rows equal the same rows
+//! run alone, bit for bit.
 
 use candle_core::{DType, Device, Tensor};
 
@@ -140,7 +141,8 @@ impl PanelWeight {
         let tasks = (rayon::current_num_threads() * 8).clamp(1, panels.max(1));
         let per = panels.div_ceil(tasks);
         let c_ptr = SendPtr(c);
-        let nblocks = row_blocks(m).count().max(1);
+        // The tiling `pack_rows` laid `a` out in, once for every panel and depth pass.
+        let blocks: Vec<(usize, usize)> = row_blocks(m).collect();
         (0..tasks).into_par_iter().for_each(|t| {
             let c_ptr = &c_ptr;
             for p in t * per..((t + 1) * per).min(panels) {
@@ -156,8 +158,8 @@ impl PanelWeight {
                     let after = (p * NR * k + (k0 + kl) * NR).min(self.data.len());
                     let ahead = &self.data[after..(after + kl * NR).min(self.data.len())];
                     let lines = ahead.len() / NR;
-                    let per = lines.div_ceil(nblocks);
-                    for (bi, (r0, rows)) in row_blocks(m).enumerate() {
+                    let per = lines.div_ceil(blocks.len().max(1));
+                    for (bi, &(r0, rows)) in blocks.iter().enumerate() {
                         let a_blk = &a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows];
                         let prefetch = &ahead[(bi * per).min(lines) * NR..((bi + 1) * per).min(lines) * NR];
                         // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `kl × rows`,
