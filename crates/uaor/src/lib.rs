@@ -13,7 +13,7 @@ mod rng;
 
 pub use controller::{Controller, LayerTrace, SampleRequest, Trace};
 pub use entropy::{action_entropy, normalized_topk_entropy};
-pub use inject::{build_memory, reinject, reinject_with, MatMulT};
+pub use inject::{build_memory, reinject, Memory};
 pub use params::{Extractor, Location, MemoryParts, Params, Phi, Site, Trigger};
 
 #[derive(Debug, thiserror::Error)]

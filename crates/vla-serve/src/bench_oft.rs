@@ -25,18 +25,28 @@ fn injected(pred: &vla_models::policies::Prediction) -> usize {
     }
 }
 
+/// The lens' weight bytes for `flops` of UaOR work: each lens call is 2·rows·V·d FLOPs over
+/// V·d f32 weights. The reinjection's FLOPs (counted too) inflate this by their share; on a
+/// CPU the FLOP term binds anyway.
+fn lens_bytes(flops: u64) -> f64 {
+    const ACTION_ROWS: f64 = 56.0;
+    flops as f64 / (2.0 * ACTION_ROWS) * 4.0
+}
+
+/// Seconds UaOR's `flops` take at least: at `probe` GFLOP/s, or its lens bytes at `bandwidth`
+/// GB/s, whichever is slower.
+fn lens_bound(flops: u64, probe: f64, bandwidth: f64) -> f64 {
+    (flops as f64 / (probe * 1e9)).max(lens_bytes(flops) / (bandwidth * 1e9))
+}
+
 /// The `entropy` line's overhead (the median of per-round differences to `off`) against its
 /// cost bound (issue 9): the lean lens' extra matmuls (56 action rows through the LM head per
 /// measured layer, plus the reinjection) at the probe's GFLOP/s, or the LM head's bytes once
 /// per lens at the measured bandwidth, whichever is slower; and against PyTorch's
 /// every-position lens (the author's patch), when the reference ran.
 fn with_lens_bound(mut extra: serde_json::Value, overhead_s: f64, extra_flops: u64, probe: f64, bandwidth: f64, torch: &[serde_json::Value]) -> serde_json::Value {
-    const ACTION_ROWS: f64 = 56.0;
-    let flops = extra_flops as f64;
-    // Each lens call is 2·rows·V·d FLOPs over V·d f32 weights. The reinjection's FLOPs (counted
-    // too) inflate this byte figure by their share; on a CPU the FLOP term binds anyway.
-    let bytes = flops / (2.0 * ACTION_ROWS) * 4.0;
-    let bound = (flops / (probe * 1e9)).max(bytes / (bandwidth * 1e9));
+    let bytes = lens_bytes(extra_flops);
+    let bound = lens_bound(extra_flops, probe, bandwidth);
     let t = |c: &str| torch.iter().find(|r| r["config"] == c).and_then(|r| r["median_s"].as_f64());
     let full = t("entropy_full_lens").zip(t("off")).map(|(f, o)| f - o);
     let r = |v: f64| (v * 1e4).round() / 1e4;
@@ -112,7 +122,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
             }
         }
     }
-    let probe = median(rates);
+    let probe = median(rates.clone());
     // UaOR's overhead per round (entropy minus off, run back to back), then the median: this
     // VM's speed drifts by ±15 % over seconds, which a difference of two medians inherits whole.
     let of = |name: &str| configs.iter().position(|(n, _)| *n == name).map(|c| &times[c]);
@@ -126,6 +136,12 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         (!r.is_empty()).then(|| (median(r) * 1e3).round() / 1e3)
     };
     let paired_ratios: Vec<_> = configs.iter().enumerate().map(|(c, (name, _))| paired_ratio(c, name)).collect();
+    // UaOR's time in the forward over its bound at the same round's probe, then the median.
+    let in_forward_paired = configs.iter().position(|(n, _)| *n == "entropy").map(|c| {
+        let extra = flops[c].saturating_sub(flops[0]);
+        let r: Vec<f64> = in_forward[c].iter().zip(&rates).map(|(u, &rate)| u / lens_bound(extra, rate, bandwidth)).collect();
+        (median(r) * 1e4).round() / 1e4
+    });
     let rows: Vec<_> = configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c], median(in_forward[c].clone()))).collect();
     drop(policy);
     let torch = match torch_rounds {
@@ -143,6 +159,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
                 o.insert("overhead_of_medians_s".into(), json!(r(med - base_s)));
                 let bound = o.get("lens_bound_s").and_then(|b| b.as_f64()).filter(|b| *b > 0.0);
                 o.insert("uaor_in_forward_over_bound".into(), json!(bound.map(|b| r(uaor_s / b))));
+                o.insert("uaor_in_forward_over_bound_paired".into(), json!(in_forward_paired));
             }
         }
         // UaOR's own work timed inside the forward (lens, entropies, reinjections).

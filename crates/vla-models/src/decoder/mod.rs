@@ -138,6 +138,23 @@ struct LayerCtx {
     real_rows: Vec<Option<Tensor>>,
 }
 
+/// A sample's memory `O` with the retrieval's products on the model's kernels (the system BLAS
+/// where one serves Linears). Packing `O` into panels once per forward measured no faster than
+/// candle's GEMM at 702 × 1024 × 513 (4.6 vs 4.4 ms per product) and costs 1.9 ms.
+struct ModelMemory<'a>(&'a Tensor);
+
+impl uaor::Memory for ModelMemory<'_> {
+    fn tensor(&self) -> &Tensor {
+        self.0
+    }
+    fn scores(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        crate::nn::Linear::new(self.0.clone(), None).forward(x)
+    }
+    fn read(&self, s: &Tensor) -> candle_core::Result<Tensor> {
+        crate::nn::Linear::new(self.0.t()?, None).forward(s)
+    }
+}
+
 /// The builder the LM head was read from (`lm_head`, or `embed_tokens` when tied).
 #[derive(Clone)]
 struct HeadSource(VarBuilder<'static>);
@@ -410,11 +427,15 @@ impl Decoder {
             let fb = f.get(b)?;
             let memory = u.samples.get(b).and_then(|s| s.memory.as_ref());
             rows.push(match (u.controller.injection(l, site, b), memory) {
-                (Some(p), Some(m)) => uaor::reinject_with(&x.get(b)?, &fb, m, ctx.real_rows[b].as_ref(), p, &crate::nn::matmul_t)?,
+                (Some(p), Some(m)) => uaor::reinject(&x.get(b)?, &fb, &ModelMemory(m), ctx.real_rows[b].as_ref(), p)?,
                 _ => fb,
             });
         }
-        Ok(Tensor::stack(&rows, 0)?)
+        // One sample (a robot's request): no copy to stack.
+        match rows.len() {
+            1 => Ok(rows.remove(0).unsqueeze(0)?),
+            _ => Ok(Tensor::stack(&rows, 0)?),
+        }
     }
 
     /// Action Entropy of layer `l`'s output for the samples that want it: only their action

@@ -55,12 +55,6 @@ pub fn linear(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
     linear_b(inp, out, true, vb)
 }
 
-/// `a · bᵀ` as a bias-free [`Linear`] with weight `b`: counted, and on the system BLAS where
-/// that serves Linears (UaOR's retrieval runs on the model's kernels).
-pub fn matmul_t(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    Linear::new(b.clone(), None).forward(a)
-}
-
 /// torch `LayerNorm` (weight and bias).
 pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
     Ok(LayerNorm::new(get(&vb, &[size], "weight")?, get(&vb, &[size], "bias")?, eps))
