@@ -118,30 +118,33 @@ impl PanelWeight {
         }
         let m = x.elem_count() / k;
         let x = x.reshape((m, k))?;
-        let a = with_cpu_f32(&x, |a| pack_rows(a, m, k))?;
         // Not zero-filled: a fresh 7 MB buffer per lens call would cost its page faults and
         // clearing, and every element is stored before it is read.
         let mut c = Vec::<f32>::with_capacity(m * n);
-        // SAFETY: `c` has room for `m · n`; with `k ≥ 1` the first depth pass stores every
-        // one of them (later passes add to stored values), so all are set before `set_len`.
-        unsafe {
-            self.multiply(&a, m, c.as_mut_ptr());
+        // SAFETY: `a` is `m × k` in the layout `rows_for` says; `c` has room for `m · n`;
+        // with `k ≥ 1` the first depth pass stores every one of them (later passes add to
+        // stored values), so all are set before `set_len`.
+        with_cpu_f32(&x, |a| unsafe {
+            match Rows::of(m) {
+                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, c.as_mut_ptr()),
+                Rows::InPlace => self.multiply(a, m, Rows::InPlace, c.as_mut_ptr()),
+            }
             c.set_len(m * n);
-        }
+        })?;
         Tensor::from_vec(c, out, &Device::Cpu)
     }
 
     /// `c [m, n] = a · wᵀ`, the panels split over the thread pool.
     ///
     /// # Safety
-    /// `c` is valid for `m · n` writes; `a` is [`pack_rows`] of `m` rows.
-    unsafe fn multiply(&self, a: &[f32], m: usize, c: *mut f32) {
+    /// `c` is valid for `m · n` writes; `a` holds `m × k` laid out as `rows` says.
+    unsafe fn multiply(&self, a: &[f32], m: usize, rows_layout: Rows, c: *mut f32) {
         let (n, k) = (self.n, self.k);
         let panels = n.div_ceil(NR);
         let tasks = (rayon::current_num_threads() * 8).clamp(1, panels.max(1));
         let per = panels.div_ceil(tasks);
         let c_ptr = SendPtr(c);
-        // The tiling `pack_rows` laid `a` out in, once for every panel and depth pass.
+        // The row blocks, once for every panel and depth pass.
         let blocks: Vec<(usize, usize)> = row_blocks(m).collect();
         (0..tasks).into_par_iter().for_each(|t| {
             let c_ptr = &c_ptr;
@@ -160,15 +163,19 @@ impl PanelWeight {
                     let lines = ahead.len() / NR;
                     let per = lines.div_ceil(blocks.len().max(1));
                     for (bi, &(r0, rows)) in blocks.iter().enumerate() {
-                        let a_blk = &a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows];
+                        let (a_blk, row_stride, depth_stride) = match rows_layout {
+                            Rows::Packed => (&a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows], 1, rows),
+                            Rows::InPlace => (&a[r0 * k + k0..(r0 + rows - 1) * k + k0 + kl], k, 1),
+                        };
                         let prefetch = &ahead[(bi * per).min(lines) * NR..((bi + 1) * per).min(lines) * NR];
-                        // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `kl × rows`,
-                        // the panel slice `kl × 16`; task `t` alone writes columns
+                        // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `rows` rows
+                        // of `kl` depths at those strides, the panel slice `kl × 16`; task `t`
+                        // alone writes columns
                         // `[16p, 16p + cols)` of rows `[r0, r0 + rows)` of `c` (`m × n`).
                         unsafe {
                             let c_blk = c_ptr.0.add(r0 * n + p * NR);
                             let b = &panel[k0 * NR..(k0 + kl) * NR];
-                            tile(Tile { rows, kl, a: a_blk, b, prefetch, c: c_blk, ldc: n, cols, accumulate: k0 > 0 });
+                            tile(Tile { rows, kl, a: a_blk, row_stride, depth_stride, b, prefetch, c: c_blk, ldc: n, cols, accumulate: k0 > 0 });
                         }
                     }
                 }
@@ -202,9 +209,28 @@ fn row_blocks(m: usize) -> impl Iterator<Item = (usize, usize)> {
     head.chain(tail.filter(|&(_, rows)| rows > 0))
 }
 
+/// How a product reads its input rows. Packing them (each row block depth-major, its rows'
+/// values for one depth side by side) is a sequential copy of the whole input per call: at
+/// 702 × 1024 it held the other core idle, and reading in place ran 8–30 % faster (best of 30:
+/// 702 × 1024 × 1024 170 → 183 GFLOP/s, 522 × 384 × 1536 146 → 190). At a few rows through a
+/// wide weight (the lens) the copy is small and the packed block 3 % faster (194 vs 188).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Rows {
+    Packed,
+    InPlace,
+}
+
+impl Rows {
+    fn of(m: usize) -> Self {
+        match m <= 64 {
+            true => Self::Packed,
+            false => Self::InPlace,
+        }
+    }
+}
+
 /// `a [m, k]` as row blocks of up to 6 ([`row_blocks`]), each depth-major: block `r0` stores
-/// `a[r0 + i, kk]` at `r0·k + kk·rows + i`, so a kernel reads its rows' values for one depth
-/// side by side.
+/// `a[r0 + i, kk]` at `r0·k + kk·rows + i`.
 fn pack_rows(a: &[f32], m: usize, k: usize) -> Vec<f32> {
     let mut out = vec![0f32; m * k];
     for (r0, rows) in row_blocks(m) {
@@ -223,8 +249,10 @@ struct Tile<'a> {
     rows: usize,
     /// Depths in this pass.
     kl: usize,
-    /// `kl × rows`, depth-major.
+    /// `rows` rows of `kl` depths: row `i`, depth `kk` at `i·row_stride + kk·depth_stride`.
     a: &'a [f32],
+    row_stride: usize,
+    depth_stride: usize,
     /// `kl × 16`, depth-major.
     b: &'a [f32],
     /// Panel data to pull into L2, its 16-value lines spread evenly over the depths (may be
@@ -263,13 +291,16 @@ unsafe fn tile(t: Tile) {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel<const R: usize>(t: Tile) {
     use std::arch::x86_64::*;
-    let (a, b, kl) = (t.a.as_ptr(), t.b.as_ptr(), t.kl.min(t.a.len() / R).min(t.b.len() / NR));
+    // Depths `a` holds for all `R` rows (the last row's values end the slice).
+    let in_a = t.a.len().saturating_sub((R - 1) * t.row_stride).div_ceil(t.depth_stride.max(1));
+    let (b, kl, ds) = (t.b.as_ptr(), t.kl.min(in_a).min(t.b.len() / NR), t.depth_stride);
+    let a: [*const f32; R] = std::array::from_fn(|i| t.a.as_ptr().add(i * t.row_stride));
     let mut s = [[_mm256_setzero_ps(); 2]; R];
     let step = |s: &mut [[__m256; 2]; R], kk: usize| {
         let b0 = _mm256_loadu_ps(b.add(kk * NR));
         let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
         for (i, si) in s.iter_mut().enumerate() {
-            let av = _mm256_broadcast_ss(&*a.add(kk * R + i));
+            let av = _mm256_broadcast_ss(&*a[i].add(kk * ds));
             si[0] = _mm256_fmadd_ps(av, b0, si[0]);
             si[1] = _mm256_fmadd_ps(av, b1, si[1]);
         }
@@ -335,8 +366,9 @@ mod tests {
             return Ok(());
         }
         // Rows past one block and a remainder, a partial last panel, depths that end
-        // within the first pass and one over three passes (the accumulating stores).
-        for (m, n, k) in [(1, 1, 1), (7, 17, 300), (13, 40, 513), (56, 100, 256), (6, 16, 1), (5, 33, 2100), (8, 20, 64)] {
+        // within the first pass and one over three passes (the accumulating stores); up to
+        // 64 rows packed, more read in place.
+        for (m, n, k) in [(1, 1, 1), (7, 17, 300), (13, 40, 513), (56, 100, 256), (6, 16, 1), (5, 33, 2100), (8, 20, 64), (65, 17, 300), (131, 40, 2100)] {
             let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
             let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
             let got = PanelWeight::pack(&w)?.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
@@ -357,10 +389,12 @@ mod tests {
         }
         let (n, k) = (50, 700);
         let w = PanelWeight::pack(&Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?)?;
-        let x = Tensor::randn(0f32, 1.0, (3, 11, k), &Device::Cpu)?;
+        // 90 rows, read in place; one row alone is packed.
+        let x = Tensor::randn(0f32, 1.0, (3, 30, k), &Device::Cpu)?;
+        assert_eq!(Rows::of(90), Rows::InPlace);
         let batch = w.forward(&x)?;
-        assert_eq!(batch.dims(), &[3, 11, n]);
-        for (b, r) in [(0, 0), (1, 5), (2, 10)] {
+        assert_eq!(batch.dims(), &[3, 30, n]);
+        for (b, r) in [(0, 0), (1, 5), (2, 29)] {
             let solo = w.forward(&x.get(b)?.get(r)?.unsqueeze(0)?)?.squeeze(0)?;
             let from_batch = batch.get(b)?.get(r)?;
             assert_eq!(solo.to_vec1::<f32>()?, from_batch.to_vec1::<f32>()?, "row ({b}, {r})");
@@ -378,11 +412,13 @@ mod tests {
         let (m, n, k) = (13, 37, 2100);
         let w = PanelWeight::pack(&Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?)?;
         let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
-        let a = pack_rows(&x.flatten_all()?.to_vec1()?, m, k);
-        let mut c = vec![f32::NAN; m * n];
-        // SAFETY: `c` holds `m · n`.
-        unsafe { w.multiply(&a, m, c.as_mut_ptr()) };
-        assert_eq!(c, w.forward(&x)?.flatten_all()?.to_vec1::<f32>()?);
+        let a = x.flatten_all()?.to_vec1::<f32>()?;
+        for (rows, a) in [(Rows::InPlace, a.clone()), (Rows::Packed, pack_rows(&a, m, k))] {
+            let mut c = vec![f32::NAN; m * n];
+            // SAFETY: `c` holds `m · n`, `a` is `m × k` in the layout `rows`.
+            unsafe { w.multiply(&a, m, rows, c.as_mut_ptr()) };
+            assert_eq!(c, w.forward(&x)?.flatten_all()?.to_vec1::<f32>()?, "{rows:?}");
+        }
         Ok(())
     }
 
