@@ -150,7 +150,7 @@ impl Module for Linear {
         let (n, k) = self.dims();
         count_matmul(x.elem_count() / k.max(1), n, k);
         let (y, bias) = match &self.inner {
-            Inner::Panels { w, bias } => (w.forward(x)?, bias.as_ref()),
+            Inner::Panels { w, bias } => return w.forward_biased(x, bias.as_ref()),
             Inner::Plain(l) => match blas::get() {
                 Some(b) if x.device().is_cpu() && x.dtype() == l.weight().dtype() && (x.dtype() == DType::F32 || (x.dtype() == DType::BF16 && b.has_bf16())) => {
                     (b.linear(x, l.weight())?, l.bias())

@@ -19,6 +19,9 @@ const MR: usize = 6;
 /// Depth per pass: a row block's `6 × 1024` f32 (24 KiB) stays in L1 while the panel's
 /// `1024 × 16` (64 KiB) streams from L2; 128–512 measured slower on Zen 3 (`bench gemm`).
 const KC: usize = 1024;
+/// Panels a row block read in place serves in turn: their `4 × 1024 × 16` f32 (256 KiB) stay
+/// in L2 while the block stays in L1.
+const GROUP: usize = 4;
 
 /// `w [N, K]` as panels: `data[p·16K + k·16 + j] = w[16p + j, k]`, the last panel zero-padded.
 pub struct PanelWeight {
@@ -104,30 +107,47 @@ impl PanelWeight {
 
     /// `x [.., K] · wᵀ` → `[.., N]`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward_biased(x, None)
+    }
+
+    /// `x · wᵀ + bias`, the bias (`[N]`) added as each output is stored: candle's
+    /// `broadcast_add` after the product wrote a second 3 MB tensor for a ViT's fc1
+    /// (522 × 1536 × 384), 1.1 ms on top of its 4.7 (best of 30, alternating in one process).
+    pub fn forward_biased(&self, x: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Tensor> {
         let (n, k) = (self.n, self.k);
         let dims = x.dims().to_vec();
         if dims.last() != Some(&k) || x.dtype() != DType::F32 || !x.device().is_cpu() {
             return Err(err(format!("x {dims:?} {:?} on {:?} vs an f32 w [{n}, {k}]", x.dtype(), x.device())));
         }
+        let bias: Option<Vec<f32>> = match bias {
+            Some(b) if b.dims() != [n] || b.dtype() != DType::F32 => return Err(err(format!("bias {:?} {:?} vs an f32 w [{n}, {k}]", b.dims(), b.dtype()))),
+            Some(b) => Some(b.to_device(&Device::Cpu)?.to_vec1()?),
+            None => None,
+        };
         let mut out = dims;
         if let Some(last) = out.last_mut() {
             *last = n;
         }
         if k == 0 {
-            return Tensor::zeros(out, DType::F32, &Device::Cpu);
+            let zeros = Tensor::zeros(out, DType::F32, &Device::Cpu)?;
+            return match bias {
+                Some(b) => zeros.broadcast_add(&Tensor::from_vec(b, n, &Device::Cpu)?),
+                None => Ok(zeros),
+            };
         }
         let m = x.elem_count() / k;
         let x = x.reshape((m, k))?;
         // Not zero-filled: a fresh 7 MB buffer per lens call would cost its page faults and
         // clearing, and every element is stored before it is read.
         let mut c = Vec::<f32>::with_capacity(m * n);
-        // SAFETY: `a` is `m × k` in the layout `rows_for` says; `c` has room for `m · n`;
+        let bias = bias.as_deref();
+        // SAFETY: `a` is `m × k` in the layout `Rows::of` picks; `c` has room for `m · n`;
         // with `k ≥ 1` the first depth pass stores every one of them (later passes add to
-        // stored values), so all are set before `set_len`.
+        // stored values), so all are set before `set_len`; `bias` holds `n`.
         with_cpu_f32(&x, |a| unsafe {
             match Rows::of(m) {
-                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, c.as_mut_ptr()),
-                Rows::InPlace => self.multiply(a, m, Rows::InPlace, c.as_mut_ptr()),
+                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, bias, c.as_mut_ptr()),
+                Rows::InPlace => self.multiply(a, m, Rows::InPlace, bias, c.as_mut_ptr()),
             }
             c.set_len(m * n);
         })?;
@@ -137,8 +157,9 @@ impl PanelWeight {
     /// `c [m, n] = a · wᵀ`, the panels split over the thread pool.
     ///
     /// # Safety
-    /// `c` is valid for `m · n` writes; `a` holds `m × k` laid out as `rows` says.
-    unsafe fn multiply(&self, a: &[f32], m: usize, rows_layout: Rows, c: *mut f32) {
+    /// `c` is valid for `m · n` writes; `a` holds `m × k` laid out as `rows` says; `bias`,
+    /// added to every row, holds `n`.
+    unsafe fn multiply(&self, a: &[f32], m: usize, rows_layout: Rows, bias: Option<&[f32]>, c: *mut f32) {
         let (n, k) = (self.n, self.k);
         let panels = n.div_ceil(NR);
         let tasks = (rayon::current_num_threads() * 8).clamp(1, panels.max(1));
@@ -146,41 +167,56 @@ impl PanelWeight {
         let c_ptr = SendPtr(c);
         // The row blocks, once for every panel and depth pass.
         let blocks: Vec<(usize, usize)> = row_blocks(m).collect();
+        // Read in place, a row block serves several panels while it is in L1: each panel
+        // otherwise streamed the whole input (2.9 MB at 702 rows) from L3 or DRAM again.
+        let group = match rows_layout {
+            Rows::Packed => 1,
+            Rows::InPlace => GROUP,
+        };
         (0..tasks).into_par_iter().for_each(|t| {
             let c_ptr = &c_ptr;
-            for p in t * per..((t + 1) * per).min(panels) {
-                let cols = NR.min(n - p * NR);
-                let panel = &self.data[p * NR * k..(p + 1) * NR * k];
+            let mine = t * per..((t + 1) * per).min(panels);
+            for g0 in mine.clone().step_by(group) {
+                let group = g0..(g0 + group).min(mine.end);
                 for k0 in (0..k).step_by(KC) {
                     let kl = KC.min(k - k0);
-                    // The next depth pass (or panel) follows in memory: the row blocks
-                    // prefetch it into L2, each its share of the lines spread over its
-                    // depths, so no block waits on DRAM. All of it from the first block asked
-                    // for 64 B every few cycles: the lens ran at 149 against 177 GFLOP/s
-                    // (median of best-of-30, 56 × 1024 × 32064; 161 vs 174 at d 4096).
-                    let after = (p * NR * k + (k0 + kl) * NR).min(self.data.len());
-                    let ahead = &self.data[after..(after + kl * NR).min(self.data.len())];
-                    let lines = ahead.len() / NR;
-                    let per = lines.div_ceil(blocks.len().max(1));
                     for (bi, &(r0, rows)) in blocks.iter().enumerate() {
                         let (a_blk, row_stride, depth_stride) = match rows_layout {
                             Rows::Packed => (&a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows], 1, rows),
                             Rows::InPlace => (&a[r0 * k + k0..(r0 + rows - 1) * k + k0 + kl], k, 1),
                         };
-                        let prefetch = &ahead[(bi * per).min(lines) * NR..((bi + 1) * per).min(lines) * NR];
-                        // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `rows` rows
-                        // of `kl` depths at those strides, the panel slice `kl × 16`; task `t`
-                        // alone writes columns
-                        // `[16p, 16p + cols)` of rows `[r0, r0 + rows)` of `c` (`m × n`).
-                        unsafe {
-                            let c_blk = c_ptr.0.add(r0 * n + p * NR);
-                            let b = &panel[k0 * NR..(k0 + kl) * NR];
-                            tile(Tile { rows, kl, a: a_blk, row_stride, depth_stride, b, prefetch, c: c_blk, ldc: n, cols, accumulate: k0 > 0 });
+                        for p in group.clone() {
+                            let cols = NR.min(n - p * NR);
+                            let b = &self.data[p * NR * k + k0 * NR..p * NR * k + (k0 + kl) * NR];
+                            let prefetch = self.ahead(p, k0, kl, bi, blocks.len());
+                            // After the last pass's sum, as the plain path adds it.
+                            let bias = bias.filter(|_| k0 + kl == k).map(|b| &b[p * NR..p * NR + cols]);
+                            // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `rows`
+                            // rows of `kl` depths at those strides, `b` `kl × 16`; task `t`
+                            // alone writes columns `[16p, 16p + cols)` of rows
+                            // `[r0, r0 + rows)` of `c` (`m × n`).
+                            unsafe {
+                                let c_blk = c_ptr.0.add(r0 * n + p * NR);
+                                tile(Tile { rows, kl, a: a_blk, row_stride, depth_stride, b, prefetch, c: c_blk, ldc: n, cols, accumulate: k0 > 0, bias });
+                            }
                         }
                     }
                 }
             }
         });
+    }
+
+    /// Row block `bi`'s (of `blocks`) share of what follows panel `p`'s depth pass at `k0`
+    /// in memory (its next pass, or the next panel): the row blocks prefetch it into L2, each
+    /// its share of the lines spread over its depths, so no block waits on DRAM. All of it
+    /// from the first block asked for 64 B every few cycles: the lens ran at 149 against 177
+    /// GFLOP/s (median of best-of-30, 56 × 1024 × 32064; 161 vs 174 at d 4096).
+    fn ahead(&self, p: usize, k0: usize, kl: usize, bi: usize, blocks: usize) -> &[f32] {
+        let after = (p * NR * self.k + (k0 + kl) * NR).min(self.data.len());
+        let ahead = &self.data[after..(after + kl * NR).min(self.data.len())];
+        let lines = ahead.len() / NR;
+        let per = lines.div_ceil(blocks.max(1));
+        &ahead[(bi * per).min(lines) * NR..((bi + 1) * per).min(lines) * NR]
     }
 }
 
@@ -264,6 +300,8 @@ struct Tile<'a> {
     cols: usize,
     /// Add to `c` (a later depth pass) instead of storing.
     accumulate: bool,
+    /// Added to each row's `cols` outputs (on the last depth pass).
+    bias: Option<&'a [f32]>,
 }
 
 /// Runs `t` with the kernel for its row count.
@@ -329,6 +367,9 @@ unsafe fn kernel<const R: usize>(t: Tile) {
         } else {
             row.copy_from_slice(&tile[..t.cols]);
         }
+        if let Some(bias) = t.bias {
+            row.iter_mut().zip(bias).for_each(|(o, b)| *o += b);
+        }
     }
 }
 
@@ -382,6 +423,28 @@ mod tests {
         Ok(())
     }
 
+    /// The bias is added after each output's whole sum (the plain Linear's order), packed or
+    /// read in place, over one depth pass or three; a bias of the wrong shape is an error.
+    #[test]
+    fn a_bias_is_added_to_the_finished_sum() -> candle_core::Result<()> {
+        if !PanelWeight::supported() {
+            return Ok(());
+        }
+        for (m, n, k) in [(5, 37, 300), (70, 37, 2100), (3, 4, 0)] {
+            let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
+            let w = PanelWeight::pack(&Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?)?;
+            let bias = Tensor::randn(0f32, 10.0, n, &Device::Cpu)?;
+            let got = w.forward_biased(&x, Some(&bias))?;
+            let want = w.forward(&x)?.broadcast_add(&bias)?;
+            assert_eq!(got.to_vec2::<f32>()?, want.to_vec2::<f32>()?, "{m}x{n}x{k}");
+        }
+        let w = PanelWeight::pack(&Tensor::zeros((4, 8), DType::F32, &Device::Cpu)?)?;
+        let x = Tensor::zeros((2, 8), DType::F32, &Device::Cpu)?;
+        assert!(w.forward_biased(&x, Some(&Tensor::zeros(5, DType::F32, &Device::Cpu)?)).is_err());
+        assert!(w.forward_biased(&x, Some(&Tensor::zeros(4, DType::BF16, &Device::Cpu)?)).is_err());
+        Ok(())
+    }
+
     #[test]
     fn a_row_gives_the_same_bits_alone_and_in_a_batch() -> candle_core::Result<()> {
         if !PanelWeight::supported() {
@@ -416,7 +479,7 @@ mod tests {
         for (rows, a) in [(Rows::InPlace, a.clone()), (Rows::Packed, pack_rows(&a, m, k))] {
             let mut c = vec![f32::NAN; m * n];
             // SAFETY: `c` holds `m · n`, `a` is `m × k` in the layout `rows`.
-            unsafe { w.multiply(&a, m, rows, c.as_mut_ptr()) };
+            unsafe { w.multiply(&a, m, rows, None, c.as_mut_ptr()) };
             assert_eq!(c, w.forward(&x)?.flatten_all()?.to_vec1::<f32>()?, "{rows:?}");
         }
         Ok(())
