@@ -158,8 +158,11 @@ fn the_libero_gripper_transform_is_opt_in() -> Result<()> {
     let pred = policy.predict(&[(observation(o)?, request(off))])?;
     // Only the gripper changes; the rest is the reference's to the parity tolerance.
     for (got, want) in pred[0].actions.iter().zip(&off.actions) {
-        ensure!(got[6] == libero_gripper(want[6]) && (got[0] - want[0]).abs() <= 1e-4 * want[0].abs().max(1e-2), "gripper {} vs {} (raw), x {} vs {}", got[6], libero_gripper(want[6]), got[0], want[0]);
+        ensure!(got[6] == libero_gripper(want[6]), "gripper {} vs {} (raw)", got[6], libero_gripper(want[6]));
     }
+    let arm = |a: &[Vec<f64>]| a.iter().map(|r| r[..6].to_vec()).collect::<Vec<_>>();
+    let err = rel_err(&arm(&pred[0].actions), &arm(&off.actions));
+    ensure!(err <= TOL, "arm dims rel err {err:e}");
     Ok(())
 }
 

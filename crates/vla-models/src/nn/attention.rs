@@ -5,11 +5,11 @@
 //! grouped K/V. Its GEMM is the opt-in system BLAS when one is loaded, else the `gemm` crate
 //! that candle's own matmul runs on.
 
-use candle_core::cpu::kernels::VecOps;
 use candle_core::{DType, Tensor};
 use rayon::prelude::*;
 
 use super::blas::{self, Blas};
+use super::panels::PanelWeight;
 use super::with_cpu_f32;
 use crate::Result;
 
@@ -156,6 +156,11 @@ fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Optio
 /// the smaller blocks' cache reuse; longer sequences still split into several tasks.
 const Q_BLOCK: usize = 512;
 
+/// Queries from which a head's products run in panels ([`PanelWeight`], each head's keys and
+/// values packed once): packing costs about one pass over them, which a decode step's few
+/// queries would not repay.
+const PANEL_QUERIES: usize = 64;
+
 /// The per-head geometry of one fused attention call over contiguous `[B, H, S, hd]` queries
 /// and `[B, Hkv, T, hd]` keys and values.
 struct Heads<'m> {
@@ -192,17 +197,28 @@ impl Heads<'_> {
     fn in_query_blocks(&self, q: &[f32], k: &[f32], v: &[f32], out: &mut [f32]) -> candle_core::Result<()> {
         let (t, hd) = (self.t, self.hd);
         let core = Core::Gemm { serial: true };
+        let panels = self.s >= PANEL_QUERIES && PanelWeight::supported();
+        let block = Q_BLOCK;
         out.par_chunks_mut(self.s * hd).enumerate().try_for_each(|(bh, out)| {
             let (qh, kh, vh, mask) = self.head(bh, q, k, v);
-            out.par_chunks_mut(Q_BLOCK * hd).enumerate().try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (blk, out)| {
+            // The head's keys and values packed once for all its query blocks.
+            let packed = panels.then(|| (PanelWeight::from_rows(kh, t, hd), PanelWeight::from_columns(vh, t, hd)));
+            out.par_chunks_mut(block * hd).enumerate().try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (blk, out)| {
                 let rows = out.len() / hd;
+                let qb = &qh[blk * block * hd..][..rows * hd];
                 scores.resize(rows * t, 0.0);
-                core.sgemm(false, true, rows, t, hd, self.scale, &qh[blk * Q_BLOCK * hd..][..rows * hd], kh, scores)?;
-                let mask = mask.map(|m| &m[blk * Q_BLOCK * t..][..rows * t]);
+                let scale = match &packed {
+                    Some((keys, _)) => keys.forward_serial(qb, rows, scores).map(|_| self.scale)?,
+                    None => core.sgemm(false, true, rows, t, hd, self.scale, qb, kh, scores).map(|_| 1.0)?,
+                };
+                let mask = mask.map(|m| &m[blk * block * t..][..rows * t]);
                 for (i, row) in scores.chunks_mut(t).enumerate() {
-                    softmax_row(row, mask.map(|m| &m[i * t..][..t]));
+                    softmax_row(row, scale, mask.map(|m| &m[i * t..][..t]));
                 }
-                core.sgemm(false, false, rows, hd, t, 1.0, scores, vh, out)
+                match &packed {
+                    Some((_, values)) => values.forward_serial(scores, rows, out),
+                    None => core.sgemm(false, false, rows, hd, t, 1.0, scores, vh, out),
+                }
             })
         })
     }
@@ -220,26 +236,22 @@ impl Heads<'_> {
     }
 }
 
-/// `softmax(row + mask)` in place, as candle's `softmax_last_dim` computes it.
-fn softmax_row(row: &mut [f32], mask: Option<&[f32]>) {
-    if let Some(m) = mask {
-        row.iter_mut().zip(m).for_each(|(x, m)| *x += m);
-    }
-    let mut max = f32::NEG_INFINITY;
-    // SAFETY: `row` holds `row.len()` values.
-    unsafe { f32::vec_reduce_max(row.as_ptr(), &mut max, row.len()) };
-    super::simd::exp_shifted_inplace(row, max);
-    let mut sum = 0f32;
-    // SAFETY: as above.
-    unsafe { f32::vec_reduce_sum(row.as_ptr(), &mut sum, row.len()) };
+/// `softmax(row · scale + mask)` in place, in three passes (scale, mask and maximum; exp and
+/// sum; division) where five (candle's `softmax_last_dim` after a scale) took 0.54 ms per
+/// 512 × 702 block against 0.31 for its exps alone.
+fn softmax_row(row: &mut [f32], scale: f32, mask: Option<&[f32]>) {
+    let (mut max, mut sum) = (f32::NEG_INFINITY, 0f32);
+    // No mask is an empty one (adding 0 leaves every score as it was).
+    super::simd::scale_mask_max(row, scale, mask.map_or(&[][..], |m| &m[..row.len()]), &mut max);
+    super::simd::exp_shifted_sum(row, max, &mut sum);
     row.iter_mut().for_each(|x| *x /= sum);
 }
 
 /// [`softmax_row`] over every `width`-long row, in parallel.
 fn softmax_rows(x: &mut [f32], width: usize, mask: Option<&[f32]>) {
     match mask {
-        Some(m) => x.par_chunks_mut(width).zip(m.par_chunks(width)).for_each(|(r, m)| softmax_row(r, Some(m))),
-        None => x.par_chunks_mut(width).for_each(|r| softmax_row(r, None)),
+        Some(m) => x.par_chunks_mut(width).zip(m.par_chunks(width)).for_each(|(r, m)| softmax_row(r, 1.0, Some(m))),
+        None => x.par_chunks_mut(width).for_each(|r| softmax_row(r, 1.0, None)),
     }
 }
 

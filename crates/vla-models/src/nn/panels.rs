@@ -60,24 +60,49 @@ impl PanelWeight {
         }
         let (n, k) = w.dims2()?;
         let mut data = crate::checkpoint::zeroed_f32(n.div_ceil(NR) * NR * k);
-        with_cpu_f32(w, |src| {
-            data.par_chunks_mut((NR * k).max(1)).enumerate().for_each(|(p, panel)| {
-                let rows = &src[p * NR * k..((p + 1) * NR).min(n) * k];
-                // Depth blocks of 64: the 4 KiB being written stays in L1 while each of the
-                // panel's rows fills its column, and every output line is written whole
-                // (a row-at-a-time transpose strode over the whole panel: 1–3 GB/s at load).
-                for k0 in (0..k).step_by(64) {
-                    let kl = 64.min(k - k0);
-                    let out = &mut panel[k0 * NR..(k0 + kl) * NR];
-                    for (j, row) in rows.chunks_exact(k).enumerate() {
-                        for (kk, v) in row[k0..k0 + kl].iter().enumerate() {
-                            out[kk * NR + j] = *v;
-                        }
-                    }
-                }
-            });
-        })?;
+        with_cpu_f32(w, |src| data.par_chunks_mut((NR * k).max(1)).enumerate().for_each(|(p, panel)| fill_panel(panel, src, p, n, k)))?;
         Ok(Self { data, n, k })
+    }
+
+    /// Packs `w [n, k]` (row-major) on the calling thread: a product made inside a parallel
+    /// task (an attention head's keys).
+    pub(crate) fn from_rows(w: &[f32], n: usize, k: usize) -> Self {
+        let mut data = vec![0f32; n.div_ceil(NR) * NR * k];
+        data.chunks_mut((NR * k).max(1)).enumerate().for_each(|(p, panel)| fill_panel(panel, w, p, n, k));
+        Self { data, n, k }
+    }
+
+    /// Packs `vᵀ` for `v [k, n]` (row-major) on the calling thread: panel `p`'s depth `kk`
+    /// is `v[kk, 16p .. 16p + 16]`, a plain copy (an attention head's values).
+    pub(crate) fn from_columns(v: &[f32], k: usize, n: usize) -> Self {
+        let mut data = vec![0f32; n.div_ceil(NR) * NR * k];
+        for (p, panel) in data.chunks_mut((NR * k).max(1)).enumerate() {
+            let cols = NR.min(n - p * NR);
+            for (kk, out) in panel.chunks_exact_mut(NR).enumerate() {
+                out[..cols].copy_from_slice(&v[kk * n + p * NR..][..cols]);
+            }
+        }
+        Self { data, n, k }
+    }
+
+    /// `c [m, n] = a [m, k] · wᵀ` on the calling thread, for `a` row-major.
+    pub(crate) fn forward_serial(&self, a: &[f32], m: usize, c: &mut [f32]) -> candle_core::Result<()> {
+        let (n, k) = (self.n, self.k);
+        if a.len() != m * k || c.len() != m * n {
+            return Err(err(format!("serial product of a {} (m {m}, k {k}) into c {} (n {n})", a.len(), c.len())));
+        }
+        if k == 0 {
+            c.fill(0.0);
+            return Ok(());
+        }
+        // SAFETY: `a` holds `m × k` in the layout passed, `c` `m · n`.
+        unsafe {
+            match Rows::of(m) {
+                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, None, Threads::Caller, c.as_mut_ptr()),
+                Rows::InPlace => self.multiply(a, m, Rows::InPlace, None, Threads::Caller, c.as_mut_ptr()),
+            }
+        }
+        Ok(())
     }
 
     pub fn dtype(&self) -> DType {
@@ -146,8 +171,8 @@ impl PanelWeight {
         // stored values), so all are set before `set_len`; `bias` holds `n`.
         with_cpu_f32(&x, |a| unsafe {
             match Rows::of(m) {
-                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, bias, c.as_mut_ptr()),
-                Rows::InPlace => self.multiply(a, m, Rows::InPlace, bias, c.as_mut_ptr()),
+                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, bias, Threads::Pool, c.as_mut_ptr()),
+                Rows::InPlace => self.multiply(a, m, Rows::InPlace, bias, Threads::Pool, c.as_mut_ptr()),
             }
             c.set_len(m * n);
         })?;
@@ -159,10 +184,13 @@ impl PanelWeight {
     /// # Safety
     /// `c` is valid for `m · n` writes; `a` holds `m × k` laid out as `rows` says; `bias`,
     /// added to every row, holds `n`.
-    unsafe fn multiply(&self, a: &[f32], m: usize, rows_layout: Rows, bias: Option<&[f32]>, c: *mut f32) {
+    unsafe fn multiply(&self, a: &[f32], m: usize, rows_layout: Rows, bias: Option<&[f32]>, threads: Threads, c: *mut f32) {
         let (n, k) = (self.n, self.k);
         let panels = n.div_ceil(NR);
-        let tasks = (rayon::current_num_threads() * 8).clamp(1, panels.max(1));
+        let tasks = match threads {
+            Threads::Pool => (rayon::current_num_threads() * 8).clamp(1, panels.max(1)),
+            Threads::Caller => 1,
+        };
         let per = panels.div_ceil(tasks);
         let c_ptr = SendPtr(c);
         // The row blocks, once for every panel and depth pass.
@@ -173,7 +201,7 @@ impl PanelWeight {
             Rows::Packed => 1,
             Rows::InPlace => GROUP,
         };
-        (0..tasks).into_par_iter().for_each(|t| {
+        let task = |t: usize| {
             let c_ptr = &c_ptr;
             let mine = t * per..((t + 1) * per).min(panels);
             for g0 in mine.clone().step_by(group) {
@@ -203,7 +231,11 @@ impl PanelWeight {
                     }
                 }
             }
-        });
+        };
+        match threads {
+            Threads::Pool => (0..tasks).into_par_iter().for_each(task),
+            Threads::Caller => (0..tasks).for_each(task),
+        }
     }
 
     /// Row block `bi`'s (of `blocks`) share of what follows panel `p`'s depth pass at `k0`
@@ -218,6 +250,31 @@ impl PanelWeight {
         let per = lines.div_ceil(blocks.max(1));
         &ahead[(bi * per).min(lines) * NR..((bi + 1) * per).min(lines) * NR]
     }
+}
+
+/// Panel `p` of `w [n, k]` (row-major) into `panel` (`16 × k`, depth-major, zero past row
+/// `n`). Depth blocks of 64: the 4 KiB being written stays in L1 while each of the panel's
+/// rows fills its column, and every output line is written whole (a row-at-a-time transpose
+/// strode over the whole panel: 1–3 GB/s at load).
+fn fill_panel(panel: &mut [f32], w: &[f32], p: usize, n: usize, k: usize) {
+    let rows = &w[p * NR * k..((p + 1) * NR).min(n) * k];
+    for k0 in (0..k).step_by(64) {
+        let kl = 64.min(k - k0);
+        let out = &mut panel[k0 * NR..(k0 + kl) * NR];
+        for (j, row) in rows.chunks_exact(k).enumerate() {
+            for (kk, v) in row[k0..k0 + kl].iter().enumerate() {
+                out[kk * NR + j] = *v;
+            }
+        }
+    }
+}
+
+/// Who runs a product's panels.
+#[derive(Clone, Copy, PartialEq)]
+enum Threads {
+    Pool,
+    /// The calling thread alone (it already is one task of a parallel loop).
+    Caller,
 }
 
 /// A raw output pointer shared by tasks that write disjoint parts.
@@ -479,7 +536,7 @@ mod tests {
         for (rows, a) in [(Rows::InPlace, a.clone()), (Rows::Packed, pack_rows(&a, m, k))] {
             let mut c = vec![f32::NAN; m * n];
             // SAFETY: `c` holds `m · n`, `a` is `m × k` in the layout `rows`.
-            unsafe { w.multiply(&a, m, rows, None, c.as_mut_ptr()) };
+            unsafe { w.multiply(&a, m, rows, None, Threads::Pool, c.as_mut_ptr()) };
             assert_eq!(c, w.forward(&x)?.flatten_all()?.to_vec1::<f32>()?, "{rows:?}");
         }
         Ok(())

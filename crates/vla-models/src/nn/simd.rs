@@ -77,6 +77,48 @@ multiversion!(exp_shifted_inplace(xs: &mut [f32], shift: f32) {
     }
 });
 
+// `xs = xs · scale + mask` in place, and its maximum into `max` (NaN skipped, `-inf` for an
+// empty or all-`-inf` row): the softmax's first pass, in 16 lanes.
+multiversion!(scale_mask_max(xs: &mut [f32], scale: f32, mask: &[f32], max: &mut f32) {
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    let step = |l: &mut f32, x: &mut f32, m: f32| {
+        let v = *x * scale + m;
+        *x = v;
+        *l = if v > *l { v } else { *l };
+    };
+    let mut chunks = xs.chunks_exact_mut(16);
+    let mut masks = mask.chunks_exact(16);
+    if mask.is_empty() {
+        for c in &mut chunks {
+            lanes.iter_mut().zip(c.iter_mut()).for_each(|(l, x)| step(l, x, 0.0));
+        }
+    } else {
+        for (c, m) in (&mut chunks).zip(&mut masks) {
+            lanes.iter_mut().zip(c.iter_mut()).zip(m).for_each(|((l, x), &m)| step(l, x, m));
+        }
+    }
+    let tail_mask = masks.remainder().iter().copied().chain(std::iter::repeat(0.0));
+    lanes.iter_mut().zip(chunks.into_remainder()).zip(tail_mask).for_each(|((l, x), m)| step(l, x, m));
+    *max = lanes.iter().fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a });
+});
+
+// `xs = e^(xs - shift)` in place, and their sum into `sum` (16 lanes, then added in order).
+multiversion!(exp_shifted_sum(xs: &mut [f32], shift: f32, sum: &mut f32) {
+    let mut lanes = [0f32; 16];
+    let mut chunks = xs.chunks_exact_mut(16);
+    for c in &mut chunks {
+        for (l, x) in lanes.iter_mut().zip(c.iter_mut()) {
+            *x = exp(*x - shift);
+            *l += *x;
+        }
+    }
+    for (l, x) in lanes.iter_mut().zip(chunks.into_remainder()) {
+        *x = exp(*x - shift);
+        *l += *x;
+    }
+    *sum = lanes.iter().sum();
+});
+
 multiversion!(silu_mul(gate: &[f32], up: &[f32], out: &mut [f32]) {
     for ((o, &g), &u) in out.iter_mut().zip(gate).zip(up) {
         *o = g / (1.0 + exp(-g)) * u;
@@ -147,6 +189,39 @@ mod tests {
         for ((o, g), u) in out.iter().zip(&xs).zip(&up) {
             let want = (*g as f64 / (1.0 + (-*g as f64).exp())) * *u as f64;
             assert!((*o as f64 - want).abs() <= 1e-6 * want.abs().max(1e-30) + 1e-37, "g = {g}: {o} vs {want}");
+        }
+    }
+
+    /// The softmax's two fused passes against plain loops: the same values bit for bit, the
+    /// maximum exact (a NaN skipped, masked scores at -inf), the sum to f32 rounding; rows of
+    /// 0, 5 (all tail) and 1003 values.
+    #[test]
+    fn the_softmax_passes_match_plain_loops() {
+        for n in [0usize, 5, 1003] {
+            let xs: Vec<f32> = (0..n).map(|i| ((i * 7919) % 1000) as f32 * 0.01 - 5.0).collect();
+            let mask: Vec<f32> = (0..n).map(|i| if i % 7 == 3 { f32::NEG_INFINITY } else { (i % 3) as f32 * 0.5 }).collect();
+            for m in [&mask[..], &[][..]] {
+                let mut got = xs.clone();
+                if n > 4 {
+                    got[4] = f32::NAN;
+                }
+                let want: Vec<f32> = got.iter().enumerate().map(|(i, x)| x * 0.3 + m.get(i).copied().unwrap_or(0.0)).collect();
+                let mut max = 0.0;
+                scale_mask_max(&mut got, 0.3, m, &mut max);
+                assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+                let plain_max = want.iter().filter(|v| !v.is_nan()).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                assert_eq!(max, plain_max, "n {n}");
+                // Without the NaN, the exps and their sum.
+                got.iter_mut().filter(|v| v.is_nan()).for_each(|v| *v = 0.0);
+                let before = got.clone();
+                let mut sum = 0.0;
+                exp_shifted_sum(&mut got, 1.5, &mut sum);
+                for (g, x) in got.iter().zip(&before) {
+                    assert_eq!(g.to_bits(), exp(x - 1.5).to_bits());
+                }
+                let want_sum: f64 = got.iter().map(|&v| v as f64).sum();
+                assert!((sum as f64 - want_sum).abs() <= 1e-6 * want_sum.max(1e-30), "n {n}: {sum} vs {want_sum}");
+            }
         }
     }
 
