@@ -2,7 +2,8 @@
 //! `x · wᵀ`, with an AVX2 + FMA kernel. candle's GEMM packs the whole weight on every call,
 //! which costs most at a few rows (UaOR's logit lens: 56 action rows through a 32k vocabulary,
 //! at 0.6–0.75 of the cores' peak; decode steps; action experts); here the weight is packed at
-//! load, in place of the plain copy, and each call only packs its rows. Every output sums its
+//! load, in place of the plain copy; a call packs its rows only when they are few (the lens)
+//! and reads more in place. Every output sums its
 //! products in the same order whatever the row count, so a batch's rows equal the same rows
 //! run alone, bit for bit.
 
@@ -95,14 +96,21 @@ impl PanelWeight {
             c.fill(0.0);
             return Ok(());
         }
-        // SAFETY: `a` holds `m × k` in the layout passed, `c` `m · n`.
-        unsafe {
-            match Rows::of(m) {
-                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, None, Threads::Caller, c.as_mut_ptr()),
-                Rows::InPlace => self.multiply(a, m, Rows::InPlace, None, Threads::Caller, c.as_mut_ptr()),
-            }
-        }
+        // SAFETY: `a` holds `m × k`, `c` `m · n`.
+        unsafe { self.product(a, m, None, Threads::Caller, c.as_mut_ptr()) };
         Ok(())
+    }
+
+    /// `c = a · wᵀ (+ bias)` for `a` `m × k` row-major, its rows in the layout [`Rows::of`]
+    /// picks.
+    ///
+    /// # Safety
+    /// As [`Self::multiply`]; `a` holds `m × k`.
+    unsafe fn product(&self, a: &[f32], m: usize, bias: Option<&[f32]>, threads: Threads, c: *mut f32) {
+        match Rows::of(m) {
+            Rows::Packed => self.multiply(&pack_rows(a, m, self.k), m, Rows::Packed, bias, threads, c),
+            Rows::InPlace => self.multiply(a, m, Rows::InPlace, bias, threads, c),
+        }
     }
 
     pub fn dtype(&self) -> DType {
@@ -170,10 +178,7 @@ impl PanelWeight {
         // with `k ≥ 1` the first depth pass stores every one of them (later passes add to
         // stored values), so all are set before `set_len`; `bias` holds `n`.
         with_cpu_f32(&x, |a| unsafe {
-            match Rows::of(m) {
-                Rows::Packed => self.multiply(&pack_rows(a, m, k), m, Rows::Packed, bias, Threads::Pool, c.as_mut_ptr()),
-                Rows::InPlace => self.multiply(a, m, Rows::InPlace, bias, Threads::Pool, c.as_mut_ptr()),
-            }
+            self.product(a, m, bias, Threads::Pool, c.as_mut_ptr());
             c.set_len(m * n);
         })?;
         Tensor::from_vec(c, out, &Device::Cpu)
