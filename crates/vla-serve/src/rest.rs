@@ -37,8 +37,15 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/metrics", get(metrics))
         .merge(crate::dashboard::pages())
         .merge(guarded)
-        .fallback(|| async { ServeError::new(Code::NotFound, "no such route") })
+        .fallback(not_found)
         .with_state(app)
+}
+
+/// A 404 that reads the request's body first (up to 1 MiB): a body left unread makes the
+/// server close the connection, and a client that pooled it may fail its next request.
+async fn not_found(req: Request) -> ServeError {
+    let _ = axum::body::to_bytes(req.into_body(), 1 << 20).await;
+    ServeError::new(Code::NotFound, "no such route")
 }
 
 async fn auth(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {

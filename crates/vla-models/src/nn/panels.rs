@@ -152,11 +152,9 @@ impl PanelWeight {
         if dims.last() != Some(&k) || x.dtype() != DType::F32 || !x.device().is_cpu() {
             return Err(err(format!("x {dims:?} {:?} on {:?} vs an f32 w [{n}, {k}]", x.dtype(), x.device())));
         }
-        let bias: Option<Vec<f32>> = match bias {
-            Some(b) if b.dims() != [n] || b.dtype() != DType::F32 => return Err(err(format!("bias {:?} {:?} vs an f32 w [{n}, {k}]", b.dims(), b.dtype()))),
-            Some(b) => Some(b.to_device(&Device::Cpu)?.to_vec1()?),
-            None => None,
-        };
+        if let Some(b) = bias.filter(|b| b.dims() != [n] || b.dtype() != DType::F32 || !b.device().is_cpu()) {
+            return Err(err(format!("bias {:?} {:?} on {:?} vs an f32 w [{n}, {k}]", b.dims(), b.dtype(), b.device())));
+        }
         let mut out = dims;
         if let Some(last) = out.last_mut() {
             *last = n;
@@ -164,7 +162,7 @@ impl PanelWeight {
         if k == 0 {
             let zeros = Tensor::zeros(out, DType::F32, &Device::Cpu)?;
             return match bias {
-                Some(b) => zeros.broadcast_add(&Tensor::from_vec(b, n, &Device::Cpu)?),
+                Some(b) => zeros.broadcast_add(b),
                 None => Ok(zeros),
             };
         }
@@ -173,14 +171,18 @@ impl PanelWeight {
         // Not zero-filled: a fresh 7 MB buffer per lens call would cost its page faults and
         // clearing, and every element is stored before it is read.
         let mut c = Vec::<f32>::with_capacity(m * n);
-        let bias = bias.as_deref();
-        // SAFETY: `a` is `m × k` in the layout `Rows::of` picks; `c` has room for `m · n`;
-        // with `k ≥ 1` the first depth pass stores every one of them (later passes add to
-        // stored values), so all are set before `set_len`; `bias` holds `n`.
-        with_cpu_f32(&x, |a| unsafe {
+        // SAFETY: `a` is `m × k`; `c` has room for `m · n`; with `k ≥ 1` the first depth pass
+        // stores every one of them (later passes add to stored values), so all are set before
+        // `set_len`; `bias` holds `n`.
+        let mut run = |a: &[f32], bias: Option<&[f32]>| unsafe {
             self.product(a, m, bias, Threads::Pool, c.as_mut_ptr());
             c.set_len(m * n);
-        })?;
+        };
+        with_cpu_f32(&x, |a| match bias {
+            // Borrowed, not copied: a decode step's q/k/v biases are read every token.
+            Some(b) => with_cpu_f32(b, |b| run(a, Some(b))),
+            None => Ok(run(a, None)),
+        })??;
         Tensor::from_vec(c, out, &Device::Cpu)
     }
 
@@ -373,13 +375,22 @@ struct Tile<'a> {
 /// block with row stride `ldc`, this caller's alone.
 unsafe fn tile(t: Tile) {
     #[cfg(target_arch = "x86_64")]
-    match t.rows {
-        6 => kernel::<6>(t),
-        5 => kernel::<5>(t),
-        4 => kernel::<4>(t),
-        3 => kernel::<3>(t),
-        2 => kernel::<2>(t),
-        _ => kernel::<1>(t),
+    // Packed rows at a compile-time stride: a decode step's one row runs 2 FMAs per depth,
+    // and a run-time stride there cost 15 % of a LLaVA-VLA token (0.037 → 0.043 s).
+    let packed = t.row_stride == 1 && t.depth_stride == t.rows;
+    match (t.rows, packed) {
+        (6, true) => kernel::<6, true>(t),
+        (5, true) => kernel::<5, true>(t),
+        (4, true) => kernel::<4, true>(t),
+        (3, true) => kernel::<3, true>(t),
+        (2, true) => kernel::<2, true>(t),
+        (6, false) => kernel::<6, false>(t),
+        (5, false) => kernel::<5, false>(t),
+        (4, false) => kernel::<4, false>(t),
+        (3, false) => kernel::<3, false>(t),
+        (2, false) => kernel::<2, false>(t),
+        (_, true) => kernel::<1, true>(t),
+        (_, false) => kernel::<1, false>(t),
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = t;
@@ -389,7 +400,7 @@ unsafe fn tile(t: Tile) {
 /// pass) into `c`: the columns past `cols` (the padded panel's tail) are dropped.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn kernel<const R: usize>(t: Tile) {
+unsafe fn kernel<const R: usize, const PACKED: bool>(t: Tile) {
     use std::arch::x86_64::*;
     // Depths `a` holds for all `R` rows (the last row's values end the slice).
     let in_a = t.a.len().saturating_sub((R - 1) * t.row_stride).div_ceil(t.depth_stride.max(1));
@@ -400,7 +411,7 @@ unsafe fn kernel<const R: usize>(t: Tile) {
         let b0 = _mm256_loadu_ps(b.add(kk * NR));
         let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
         for (i, si) in s.iter_mut().enumerate() {
-            let av = _mm256_broadcast_ss(&*a[i].add(kk * ds));
+            let av = _mm256_broadcast_ss(&*if PACKED { a[0].add(kk * R + i) } else { a[i].add(kk * ds) });
             si[0] = _mm256_fmadd_ps(av, b0, si[0]);
             si[1] = _mm256_fmadd_ps(av, b1, si[1]);
         }
