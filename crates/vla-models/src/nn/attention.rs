@@ -198,20 +198,19 @@ impl Heads<'_> {
         let (t, hd) = (self.t, self.hd);
         let core = Core::Gemm { serial: true };
         let panels = self.s >= PANEL_QUERIES && PanelWeight::supported();
-        let block = Q_BLOCK;
         out.par_chunks_mut(self.s * hd).enumerate().try_for_each(|(bh, out)| {
             let (qh, kh, vh, mask) = self.head(bh, q, k, v);
             // The head's keys and values packed once for all its query blocks.
             let packed = panels.then(|| (PanelWeight::from_rows(kh, t, hd), PanelWeight::from_columns(vh, t, hd)));
-            out.par_chunks_mut(block * hd).enumerate().try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (blk, out)| {
+            out.par_chunks_mut(Q_BLOCK * hd).enumerate().try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (blk, out)| {
                 let rows = out.len() / hd;
-                let qb = &qh[blk * block * hd..][..rows * hd];
+                let qb = &qh[blk * Q_BLOCK * hd..][..rows * hd];
                 scores.resize(rows * t, 0.0);
                 let scale = match &packed {
                     Some((keys, _)) => keys.forward_serial(qb, rows, scores).map(|_| self.scale)?,
                     None => core.sgemm(false, true, rows, t, hd, self.scale, qb, kh, scores).map(|_| 1.0)?,
                 };
-                let mask = mask.map(|m| &m[blk * block * t..][..rows * t]);
+                let mask = mask.map(|m| &m[blk * Q_BLOCK * t..][..rows * t]);
                 for (i, row) in scores.chunks_mut(t).enumerate() {
                     softmax_row(row, scale, mask.map(|m| &m[i * t..][..t]));
                 }
