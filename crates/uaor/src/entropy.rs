@@ -1,9 +1,10 @@
 //! Action Entropy (spec §2): normalized entropy of the top-K logits, per position, averaged
 //! over the action positions of one sample.
 
-use candle_core::{CpuStorage, DType, Tensor};
+use candle_core::Tensor;
 use rayon::prelude::*;
 
+use crate::host::with_host_f32;
 use crate::Result;
 
 /// Normalized top-`k` entropy of one logit row, in `[0, 1]`.
@@ -141,18 +142,6 @@ fn entropy_of(values: &[f32]) -> f32 {
         }
     }
     (sum.ln() - weighted / sum).clamp(0.0, f64::MAX) as f32
-}
-
-/// `f` on the f32 values of `t` in row-major order: borrowed from a contiguous CPU f32
-/// tensor (the lens' 7 MB of logits per layer are not copied), else converted and copied.
-fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
-    {
-        let (storage, layout) = t.storage_and_layout();
-        if let (candle_core::Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) = (&*storage, layout.contiguous_offsets()) {
-            return Ok(f(&data[start..end]));
-        }
-    }
-    Ok(f(&t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?))
 }
 
 /// Mean Action Entropy of one sample from its action-position logits `[N_a, V]`.

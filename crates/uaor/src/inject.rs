@@ -10,8 +10,8 @@ use crate::{Error, Result};
 const RESCALE_EPS: f64 = 1e-6;
 
 /// Observation memory `O` `[N_o, d]` and the retrieval's two products with it. The defaults
-/// are candle's; a model crate runs them on its own kernels, with `O` packed once for every
-/// layer of a forward that injects.
+/// are candle's; a model crate runs them on its own kernels (a system BLAS where one is
+/// loaded).
 pub trait Memory {
     fn tensor(&self) -> &Tensor;
     /// `x [S, d] · Oᵀ` → `[S, N_o]`.
@@ -85,17 +85,8 @@ fn mean_abs(t: &Tensor, real: Option<&[u32]>) -> Result<f64> {
 /// in candle's separate ops at 702 × 1024, one pass each here.
 mod blend {
     use super::*;
-    use candle_core::{CpuStorage, Storage};
+    use crate::host::borrow_f32 as host;
     use rayon::prelude::*;
-
-    /// `f` on the values of a contiguous CPU f32 tensor, `None` for any other.
-    fn host<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
-        let (storage, layout) = t.storage_and_layout();
-        match (&*storage, layout.contiguous_offsets()) {
-            (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) => Some(f(&data[start..end])),
-            _ => None,
-        }
-    }
 
     /// The sum of `|v|` in 8 independent f32 lanes (one dependent chain is 4× slower), the
     /// lanes added in f64: 1024 values per row stay far inside f32's precision.

@@ -7,6 +7,7 @@
 
 pub mod controller;
 pub mod entropy;
+mod host;
 pub mod inject;
 pub mod params;
 mod rng;

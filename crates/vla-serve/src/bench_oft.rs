@@ -125,7 +125,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let probe = median(rates.clone());
     // UaOR's overhead per round (entropy minus off, run back to back), then the median: this
     // VM's speed drifts by ±15 % over seconds, which a difference of two medians inherits whole.
-    let of = |name: &str| configs.iter().position(|(n, _)| *n == name).map(|c| &times[c]);
+    let index = |name: &str| configs.iter().position(|(n, _)| *n == name);
+    let of = |name: &str| index(name).map(|c| &times[c]);
     let paired = match (of("off"), of("entropy")) {
         (Some(off), Some(ent)) if !off.is_empty() => Some(median(ent.iter().zip(off).map(|(e, o)| e - o).collect())),
         _ => None,
@@ -137,7 +138,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     };
     let paired_ratios: Vec<_> = configs.iter().enumerate().map(|(c, (name, _))| paired_ratio(c, name)).collect();
     // UaOR's time in the forward over its bound at the same round's probe, then the median.
-    let in_forward_paired = configs.iter().position(|(n, _)| *n == "entropy").map(|c| {
+    let in_forward_paired = index("entropy").map(|c| {
         let extra = flops[c].saturating_sub(flops[0]);
         let r: Vec<f64> = in_forward[c].iter().zip(&rates).map(|(u, &rate)| u / lens_bound(extra, rate, bandwidth)).collect();
         (median(r) * 1e4).round() / 1e4

@@ -3,9 +3,8 @@
 //! which costs most at a few rows (UaOR's logit lens: 56 action rows through a 32k vocabulary,
 //! at 0.6–0.75 of the cores' peak; decode steps; action experts); here the weight is packed at
 //! load, in place of the plain copy; a call packs its rows only when they are few (the lens)
-//! and reads more in place. Every output sums its
-//! products in the same order whatever the row count, so a batch's rows equal the same rows
-//! run alone, bit for bit.
+//! and reads more in place. Every output sums its products in the same order whatever the row
+//! count, so a batch's rows equal the same rows run alone, bit for bit.
 
 use candle_core::{DType, Device, Tensor};
 
@@ -216,9 +215,9 @@ impl PanelWeight {
                 for k0 in (0..k).step_by(KC) {
                     let kl = KC.min(k - k0);
                     for (bi, &(r0, rows)) in blocks.iter().enumerate() {
-                        let (a_blk, row_stride, depth_stride) = match rows_layout {
-                            Rows::Packed => (&a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows], 1, rows),
-                            Rows::InPlace => (&a[r0 * k + k0..(r0 + rows - 1) * k + k0 + kl], k, 1),
+                        let a_blk = match rows_layout {
+                            Rows::Packed => &a[r0 * k + k0 * rows..r0 * k + (k0 + kl) * rows],
+                            Rows::InPlace => &a[r0 * k + k0..(r0 + rows - 1) * k + k0 + kl],
                         };
                         for p in group.clone() {
                             let cols = NR.min(n - p * NR);
@@ -227,12 +226,12 @@ impl PanelWeight {
                             // After the last pass's sum, as the plain path adds it.
                             let bias = bias.filter(|_| k0 + kl == k).map(|b| &b[p * NR..p * NR + cols]);
                             // SAFETY: `supported()` was checked in `pack`; `a_blk` holds `rows`
-                            // rows of `kl` depths at those strides, `b` `kl × 16`; task `t`
+                            // rows of `kl` depths in `rows_layout`, `b` `kl × 16`; task `t`
                             // alone writes columns `[16p, 16p + cols)` of rows
                             // `[r0, r0 + rows)` of `c` (`m × n`).
                             unsafe {
                                 let c_blk = c_ptr.0.add(r0 * n + p * NR);
-                                tile(Tile { rows, kl, a: a_blk, row_stride, depth_stride, b, prefetch, c: c_blk, ldc: n, cols, accumulate: k0 > 0, bias });
+                                tile(Tile { rows, kl, a: a_blk, layout: rows_layout, lda: k, b, prefetch, c: c_blk, ldc: n, cols, accumulate: k0 > 0, bias });
                             }
                         }
                     }
@@ -349,10 +348,11 @@ struct Tile<'a> {
     rows: usize,
     /// Depths in this pass.
     kl: usize,
-    /// `rows` rows of `kl` depths: row `i`, depth `kk` at `i·row_stride + kk·depth_stride`.
+    /// `rows` rows of `kl` depths: row `i`, depth `kk` at `kk·rows + i` when packed, at
+    /// `i·lda + kk` in place.
     a: &'a [f32],
-    row_stride: usize,
-    depth_stride: usize,
+    layout: Rows,
+    lda: usize,
     /// `kl × 16`, depth-major.
     b: &'a [f32],
     /// Panel data to pull into L2, its 16-value lines spread evenly over the depths (may be
@@ -375,10 +375,9 @@ struct Tile<'a> {
 /// block with row stride `ldc`, this caller's alone.
 unsafe fn tile(t: Tile) {
     #[cfg(target_arch = "x86_64")]
-    // Packed rows at a compile-time stride: a decode step's one row runs 2 FMAs per depth,
-    // and a run-time stride there cost 15 % of a LLaVA-VLA token (0.037 → 0.043 s).
-    let packed = t.row_stride == 1 && t.depth_stride == t.rows;
-    match (t.rows, packed) {
+    // The layout a compile-time choice: a decode step's one row runs 2 FMAs per depth, and a
+    // run-time depth stride there cost 15 % of a LLaVA-VLA token (0.037 → 0.043 s).
+    match (t.rows, t.layout == Rows::Packed) {
         (6, true) => kernel::<6, true>(t),
         (5, true) => kernel::<5, true>(t),
         (4, true) => kernel::<4, true>(t),
@@ -402,16 +401,16 @@ unsafe fn tile(t: Tile) {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel<const R: usize, const PACKED: bool>(t: Tile) {
     use std::arch::x86_64::*;
-    // Depths `a` holds for all `R` rows (the last row's values end the slice).
-    let in_a = t.a.len().saturating_sub((R - 1) * t.row_stride).div_ceil(t.depth_stride.max(1));
-    let (b, kl, ds) = (t.b.as_ptr(), t.kl.min(in_a).min(t.b.len() / NR), t.depth_stride);
-    let a: [*const f32; R] = std::array::from_fn(|i| t.a.as_ptr().add(i * t.row_stride));
+    // Depths `a` holds for all `R` rows (in place, the last row's values end the slice).
+    let in_a = if PACKED { t.a.len() / R } else { t.a.len().saturating_sub((R - 1) * t.lda) };
+    let (b, kl) = (t.b.as_ptr(), t.kl.min(in_a).min(t.b.len() / NR));
+    let a: [*const f32; R] = std::array::from_fn(|i| if PACKED { t.a.as_ptr().add(i) } else { t.a.as_ptr().add(i * t.lda) });
     let mut s = [[_mm256_setzero_ps(); 2]; R];
     let step = |s: &mut [[__m256; 2]; R], kk: usize| {
         let b0 = _mm256_loadu_ps(b.add(kk * NR));
         let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
         for (i, si) in s.iter_mut().enumerate() {
-            let av = _mm256_broadcast_ss(&*if PACKED { a[0].add(kk * R + i) } else { a[i].add(kk * ds) });
+            let av = _mm256_broadcast_ss(&*if PACKED { a[i].add(kk * R) } else { a[i].add(kk) });
             si[0] = _mm256_fmadd_ps(av, b0, si[0]);
             si[1] = _mm256_fmadd_ps(av, b1, si[1]);
         }

@@ -71,12 +71,6 @@ macro_rules! multiversion {
     };
 }
 
-multiversion!(exp_shifted_inplace(xs: &mut [f32], shift: f32) {
-    for x in xs.iter_mut() {
-        *x = exp(*x - shift);
-    }
-});
-
 // `xs = xs · scale + mask` in place, and its maximum into `max` (NaN skipped, `-inf` for an
 // empty or all-`-inf` row): the softmax's first pass, in 16 lanes.
 multiversion!(scale_mask_max(xs: &mut [f32], scale: f32, mask: &[f32], max: &mut f32) {
@@ -179,7 +173,7 @@ mod tests {
     fn vector_loops_match_the_scalar_kernel() {
         let xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.173).collect();
         let mut got = xs.clone();
-        exp_shifted_inplace(&mut got, 3.0);
+        exp_shifted_sum(&mut got, 3.0, &mut 0.0);
         for (g, x) in got.iter().zip(&xs) {
             assert_eq!(g.to_bits(), exp(x - 3.0).to_bits(), "x = {x}");
         }
