@@ -4,37 +4,8 @@
 #![no_main]
 #![allow(dead_code, unused_imports)]
 
-#[path = "../../crates/vla-serve/src/compat.rs"]
-mod compat;
-#[path = "../../crates/vla-serve/src/config.rs"]
-mod config;
-#[path = "../../crates/vla-serve/src/dashboard.rs"]
-mod dashboard;
-#[path = "../../crates/vla-serve/src/demo.rs"]
-mod demo;
-#[path = "../../crates/vla-serve/src/engine.rs"]
-mod engine;
-#[path = "../../crates/vla-serve/src/error.rs"]
-mod error;
-#[path = "../../crates/vla-serve/src/limits.rs"]
-mod limits;
-#[path = "../../crates/vla-serve/src/load.rs"]
-mod load;
-#[path = "../../crates/vla-serve/src/loader.rs"]
-mod loader;
-#[path = "../../crates/vla-serve/src/metrics.rs"]
-mod metrics;
-#[path = "../../crates/vla-serve/src/overrides.rs"]
-mod overrides;
-#[path = "../../crates/vla-serve/src/request.rs"]
-mod request;
-#[path = "../../crates/vla-serve/src/rest.rs"]
-mod rest;
-#[path = "../../crates/vla-serve/src/safety.rs"]
-mod safety;
-#[path = "../../crates/vla-serve/src/service.rs"]
-mod service;
-
+use vla_serve::api::{act, rest};
+use vla_serve::request;
 use libfuzzer_sys::fuzz_target;
 use vla_models::policies::PolicyInfo;
 
@@ -74,7 +45,7 @@ fuzz_target!(|data: &[u8]| {
         // `/act` json-numpy payload.
         1 => {
             if let Ok(serde_json::Value::Object(obs)) = serde_json::from_slice(rest) {
-                if let Ok(input) = compat::act_input(&obs) {
+                if let Ok(input) = act::act_input(&obs) {
                     check_accepted(input, &info);
                 }
             }
@@ -82,7 +53,7 @@ fuzz_target!(|data: &[u8]| {
         // One json-numpy array.
         2 => {
             if let Ok(v) = serde_json::from_slice::<serde_json::Value>(rest) {
-                if let Ok(a) = compat::numpy(&v, "x") {
+                if let Ok(a) = act::numpy(&v, "x") {
                     let n: Option<usize> = a.shape.iter().try_fold(1usize, |acc, d| acc.checked_mul(*d));
                     assert!(n.is_some());
                 }

@@ -6,7 +6,7 @@ mod common;
 use std::time::Duration;
 
 use common::*;
-use serde_json::json;
+use serde_json::{json, Value};
 use tokio_stream::StreamExt;
 
 fn chunk_bits(c: &pb::ActionChunk) -> Vec<u64> {
@@ -219,20 +219,33 @@ async fn a_client_deadline_answers_deadline_exceeded() {
     .await
 }
 
-/// `predict --server` prints exactly what the offline command prints for the same checkpoint.
+/// `predict` offline, `predict --server` and REST `/v1/predict` go through one request
+/// decoder and one override type: for the same input they give bit-identical actions and
+/// traces, and the two CLI modes print the same bytes.
 #[tokio::test]
-async fn predict_cli_over_grpc_prints_what_offline_prints() {
+async fn predict_offline_over_grpc_and_over_rest_give_identical_answers() {
     bounded(async {
         let s = Server::demo().ready().await;
         let dir = tempfile::tempdir().unwrap();
         let (a, b) = (dir.path().join("a.png"), dir.path().join("b.png"));
-        std::fs::write(&a, png(224, 224, 1)).unwrap();
-        std::fs::write(&b, png(224, 224, 2)).unwrap();
-        let common: Vec<String> = ["--instruction", INSTRUCTION, "--image"].iter().map(|s| s.to_string()).chain([a.display().to_string(), "--image".into(), b.display().to_string(), "--proprio".into(), "0,0.1,-0.2,0.3,0,0,0.5,-0.5".into()]).collect();
-        for extra in [vec!["--json"], vec!["--json", "--trace", "--gamma", "0.3"], vec!["--uaor", "off"], vec!["--json", "--trace", "--trigger", "random", "--seed", "3"]] {
+        let (png_a, png_b) = (png(224, 224, 1), png(224, 224, 2));
+        std::fs::write(&a, &png_a).unwrap();
+        std::fs::write(&b, &png_b).unwrap();
+        let proprio = "0,0.1,-0.2,0.3,0,0,0.5,-0.5";
+        let common: Vec<String> = ["--instruction", INSTRUCTION, "--image"].iter().map(|s| s.to_string()).chain([a.display().to_string(), "--image".into(), b.display().to_string(), "--proprio".into(), proprio.into()]).collect();
+        // The flags, and the same request as REST fields (`None`: the table output, CLI only).
+        let cases: [(&[&str], Option<Value>); 5] = [
+            (&["--json"], Some(json!({}))),
+            (&["--json", "--trace", "--gamma", "0.3"], Some(json!({"trace": true, "uaor": {"gamma": 0.3}}))),
+            (&["--json", "--trace", "--uaor", "off"], Some(json!({"trace": true, "uaor": {"enabled": false}}))),
+            (&["--uaor", "off"], None),
+            (&["--json", "--trace", "--trigger", "random", "--seed", "3"], Some(json!({"trace": true, "seed": 3, "uaor": {"trigger": "random"}}))),
+        ];
+        let http = reqwest::Client::new();
+        for (extra, rest_fields) in cases {
             let run = |mode: Vec<String>| {
                 let mut cmd = std::process::Command::new(BIN);
-                cmd.arg("predict").args(&mode).args(&common).args(&extra).env("RUST_LOG", "error");
+                cmd.arg("predict").args(&mode).args(&common).args(extra).env("RUST_LOG", "error");
                 cmd.output().unwrap()
             };
             // The server sends only actions inside the declared bounds (clipped by default).
@@ -241,10 +254,27 @@ async fn predict_cli_over_grpc_prints_what_offline_prints() {
             assert!(offline.status.success() && remote.status.success(), "{}\n{}", String::from_utf8_lossy(&offline.stderr), String::from_utf8_lossy(&remote.stderr));
             assert!(!offline.stdout.is_empty());
             assert_eq!(String::from_utf8_lossy(&remote.stdout), String::from_utf8_lossy(&offline.stdout), "flags {extra:?}");
+            let Some(fields) = rest_fields else { continue };
+            let mut body = json!({
+                "instruction": INSTRUCTION,
+                "images": [{"png": b64(&png_a)}, {"png": b64(&png_b)}],
+                "proprio": proprio.split(',').map(|v| v.parse::<f64>().unwrap()).collect::<Vec<_>>(),
+            });
+            for (k, v) in fields.as_object().unwrap() {
+                body[k] = v.clone();
+            }
+            let (status, rest) = post(&http, &format!("{}/v1/predict", s.rest), &body).await;
+            assert_eq!(status, 200, "{rest}");
+            let cli: Value = serde_json::from_slice(&offline.stdout).unwrap();
+            assert_eq!(action_bits(&rest), action_bits(&cli), "REST vs offline actions, flags {extra:?}");
+            assert_eq!(rest.get("trace"), cli.get("trace"), "REST vs offline trace, flags {extra:?}");
         }
         let bad = std::process::Command::new(BIN).args(["predict", "--server", &s.grpc]).args(&common).args(["--gamma", "7"]).output().unwrap();
         assert!(!bad.status.success());
         assert!(String::from_utf8_lossy(&bad.stderr).contains("uaor.gamma"), "{}", String::from_utf8_lossy(&bad.stderr));
+        let bad = std::process::Command::new(BIN).args(["predict", "--checkpoint"]).arg(s.demo_checkpoint()).args(&common).args(["--gamma", "7"]).output().unwrap();
+        assert!(!bad.status.success());
+        assert!(String::from_utf8_lossy(&bad.stderr).contains("--gamma (uaor.gamma)"), "offline names the flag: {}", String::from_utf8_lossy(&bad.stderr));
     })
     .await
 }

@@ -12,7 +12,8 @@
 #    CUDA_ERROR_STUB_LIBRARY) is generated into lib/stubs, the place the real toolkit keeps its
 #    stub. candle's cudarc links the driver at build time (`dynamic-linking`), so this is needed
 #    to link; at run time the real libcuda.so.1 of the GPU machine's driver is used.
-# 3. Runs `cargo build --release -p vla-serve --features cuda` (niced) with:
+# 3. Runs `cargo build --release -p vla-serve -p vla-bench --features vla-serve/cuda,vla-bench/cuda`
+#    (niced) with:
 #      CUDA_HOME=CUDA_PATH=CUDA_ROOT=PREFIX/pkgs/nvidia/cu13  (cudarc's link paths, cudaforge's nvcc)
 #      PATH+=$CUDA_HOME/bin                  (cudarc reads the CUDA version from `nvcc --version`)
 #      CUDA_COMPUTE_CAP (default 80)         (no nvidia-smi to ask; PTX for sm_80 JITs on sm_80+)
@@ -77,5 +78,5 @@ export PATH=$CUDA_HOME/bin:$PATH
 nvcc --version | tail -n2 >&2
 cd "$REPO"
 start=$(date +%s)
-nice -n 19 cargo build --release -p vla-serve --features cuda "$@"
+nice -n 19 cargo build --release -p vla-serve -p vla-bench --features vla-serve/cuda,vla-bench/cuda "$@"
 echo "cuda build ok in $(( $(date +%s) - start ))s: $CARGO_TARGET_DIR/release/vla-serve" >&2

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Issue 9's GPU figures in one device call: `vla-serve bench` on the GPU beside PyTorch eager
+# Issue 9's GPU figures in one device call: `vla-bench` on the GPU beside PyTorch eager
 # on the same GPU and checkpoint.
 #
 # Here (the CPU machine), once:
 #   tools/cuda/build-check.sh                       # --features cuda binary, ~17 min cold
-#   tools/cuda/gpu-bench.sh --stage                 # .gpu/vla-serve.xz (git-ignored): stripped, xz
-# (stripped it is 62 MB, over the 64 MiB a device call carries with the tree; xz makes it ~10 MB).
+#   tools/cuda/gpu-bench.sh --stage                 # .gpu/{vla-bench,vla-serve}.xz (git-ignored): stripped, xz
+# (stripped each is ~62 MB, over the 64 MiB a device call carries with the tree; xz makes it ~10 MB).
 # Then one device call (`run`, carry [".gpu"], timeout ~540 s):
 #   bash tools/cuda/gpu-bench.sh
 # It writes every JSON line to $OUT/gpu-bench.jsonl (and stdout) and a GPU description to
@@ -16,13 +16,14 @@ REPO=$(cd "$(dirname "$0")/../.." && pwd)
 cd "$REPO"
 
 if [[ ${1:-} == --stage ]]; then
-  src=${CARGO_TARGET_DIR:-/work/target-cuda}/release/vla-serve
   mkdir -p .gpu
   grep -qxF '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >> .git/info/exclude
-  strip -o .gpu/vla-serve.tmp "$src"
-  xz -T2 -6 -c .gpu/vla-serve.tmp > .gpu/vla-serve.xz
-  rm .gpu/vla-serve.tmp
-  ls -l .gpu/vla-serve.xz
+  for b in vla-bench vla-serve; do
+    strip -o .gpu/$b.tmp "${CARGO_TARGET_DIR:-/work/target-cuda}/release/$b"
+    xz -T2 -6 -c .gpu/$b.tmp > .gpu/$b.xz
+    rm .gpu/$b.tmp
+  done
+  ls -l .gpu/*.xz
   exit 0
 fi
 
@@ -40,9 +41,11 @@ print(":".join(sorted(dirs)))
 EOF
 )
 export LD_LIBRARY_PATH=$libs:${LD_LIBRARY_PATH:-}
-bin=/tmp/vla-serve
-python3 -c "import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], 'wb'))" .gpu/vla-serve.xz "$bin"
-chmod +x "$bin"
+for b in vla-bench vla-serve; do
+  python3 -c "import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], 'wb'))" .gpu/$b.xz /tmp/$b
+  chmod +x /tmp/$b
+done
+bin=/tmp/vla-bench
 missing=$(ldd "$bin" | grep 'not found' || true)
 [[ -z $missing ]] || { echo "gpu-bench: libraries not found on this machine: $missing" | tee "$OUT/gpu-bench.jsonl"; exit 1; }
 { nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv; python3 -c "import torch; print('torch', torch.__version__)"; } > "$OUT/gpu.txt" 2>&1 || true
@@ -50,10 +53,10 @@ cat "$OUT/gpu.txt"
 
 log=$OUT/gpu-bench.jsonl
 : > "$log"
-run() { echo "# $*" | tee -a "$log"; timeout "${STEP_TIMEOUT:-240}" "$bin" bench "$@" --device cuda --torch 2>&1 | tee -a "$log"; }
+run() { echo "# $*" | tee -a "$log"; timeout "${STEP_TIMEOUT:-240}" "$bin" "$@" --device cuda --torch 2>&1 | tee -a "$log"; }
 # The bench-size policy in bf16 (the checkpoints' dtype) and f32, then the 7B layer width.
 run oft --dtype bf16 --iters 10 --warmup 3 || true
 run oft --dtype f32 --iters 10 --warmup 3 || true
-"$bin" synth openvla-oft --size 7b-width --out /tmp/oft-7b-width >/dev/null 2>&1 \
+/tmp/vla-serve synth openvla-oft --size 7b-width --out /tmp/oft-7b-width >/dev/null 2>&1 \
   && run oft --checkpoint /tmp/oft-7b-width --dtype bf16 --iters 10 --warmup 3 || true
 run gemm --dtype bf16 --iters 20 --warmup 5 || true

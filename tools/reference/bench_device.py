@@ -1,6 +1,6 @@
 """`--device` for the bench_*_torch.py timing scripts: the torch device and a `sync()` to call before each timer read.
 
-`vla-serve bench <target> --torch` passes `--device cpu` or `--device cuda:N`. On the CPU `sync()` does nothing, so
+`vla-bench <target> --torch` passes `--device cpu` or `--device cuda:N`. On the CPU `sync()` does nothing, so
 the CPU path is what it was before the flag existed. On CUDA it is `torch.cuda.synchronize(device)`: the GPU runs
 asynchronously, so a timer read without it would time the kernel launches, not the work.
 

@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
-"""PyTorch GEMM throughput at the shapes `vla-serve bench gemm` times (x [M, K] @ w [N, K]^T, a Linear).
+"""PyTorch GEMM throughput at the shapes `vla-bench gemm` times (x [M, K] @ w [N, K]^T, a Linear).
 
     python3 tools/reference/bench_gemm_torch.py --dtype f32 --threads 2 --iters 5 --warmup 1
 
 One JSON line per shape: {"config": "<M>x<K>x<N>", "median_s", "gflops", "device"}. `--checkpoint` and `--gamma`
-are accepted (and ignored) so `vla-serve bench gemm --torch` can pass its shared flags. `--device cuda:N` runs the
+are accepted (and ignored) so `vla-bench gemm --torch` can pass its shared flags. `--device cuda:N` runs the
 GEMMs there (the operands drawn on the CPU, as on the CPU path, then moved) and waits for the GPU before each
 timer read.
 """

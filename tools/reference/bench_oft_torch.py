@@ -6,7 +6,7 @@
     python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --dtype bf16 --iters 3 --warmup 1
     python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --device cuda:0   # on a GPU
 
-`vla-serve bench oft --torch` runs it as a child process with --checkpoint/--dtype/--threads/--iters/--warmup/
+`vla-bench oft --torch` runs it as a child process with --checkpoint/--dtype/--threads/--iters/--warmup/
 --gamma/--device and parses the JSON lines on stdout (everything else goes to stderr). With `--device cuda:N`
 the modules and every tensor of the forward live on that GPU (the uint8 images are uploaded, then normalized
 there), and every timer read waits for the GPU; `load_s` then includes the CUDA context start-up.
@@ -14,7 +14,7 @@ With `--lockstep` (what `bench oft --torch` uses) the timed rounds run one at a 
 signal, each right after the caller's own round of the same configurations, so that both sides see the
 same machine speed; the caller then compares round by round.
 
-Workload (the same observation as crates/vla-serve/src/bench_oft.rs): 2 uint8 224x224 images from the same
+Workload (the same observation as crates/vla-bench/src/oft.rs): 2 uint8 224x224 images from the same
 seeded LCG (so the pixels are identical to the Rust benchmark's), the 8-D proprio
 [0.1, -0.2, 0.05, 0.3, 0.0, -0.1, 0.02, -0.02] and a LIBERO-spatial instruction. One timed forward is the
 whole policy: pixels -> normalize -> DINOv2 + SigLIP -> projector, proprio projector, prompt tokens,

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""CPU timing of the π0 PyTorch reference (pi0_ref.Pi0Ref) on a checkpoint, for `vla-serve bench pi0 --torch`.
+"""CPU timing of the π0 PyTorch reference (pi0_ref.Pi0Ref) on a checkpoint, for `vla-bench pi0 --torch`.
 
     python3 tools/reference/bench_pi0_torch.py --checkpoint /tmp/vla-serve-bench/pi0-bench --threads 2
 

@@ -29,7 +29,7 @@ Ground truth for the Rust `cogact` policy parity tests (tests/fixtures/cogact/).
 UaOR (uaor.md): Action Entropy on the cognition token only (N_a = 1, the last position), observation
 memory = the 256 projected patches as they enter the LM (positions 1..257).
 
-`SeededNormal` ports vla-models' `synth::Rng` (SplitMix64 + Box-Muller), which the Rust policy uses
+`SeededNormal` ports vla-models' `rng::Rng` (SplitMix64 + Box-Muller), which the Rust policy uses
 for a request's `seed`, so a seed gives the same initial noise in both implementations.
 """
 
@@ -264,7 +264,7 @@ def sample(dit: DiT, cond, noise, sampler: str = "ddim", steps: int = 10, scale:
 
 
 class SeededNormal:
-    """vla-models `synth::Rng`: SplitMix64 from seed ^ 0x5EED0FC0FFEE, Box-Muller cosine branch, f32."""
+    """vla-models `rng::Rng`: SplitMix64 from seed ^ 0x5EED0FC0FFEE, Box-Muller cosine branch, f32."""
 
     M = (1 << 64) - 1
 

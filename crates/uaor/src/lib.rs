@@ -10,12 +10,13 @@ pub mod entropy;
 mod host;
 pub mod inject;
 pub mod params;
-mod rng;
+pub mod rng;
 
 pub use controller::{Controller, LayerTrace, SampleRequest, Trace};
 pub use entropy::{action_entropy, normalized_topk_entropy};
 pub use inject::{build_memory, reinject, Memory};
 pub use params::{Extractor, Location, MemoryParts, Params, Phi, Site, Trigger};
+pub use rng::SplitMix64;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

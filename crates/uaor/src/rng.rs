@@ -1,14 +1,15 @@
 //! A tiny seeded generator (SplitMix64): the `random` trigger must be reproducible from its
-//! seed on every platform, without pulling in a dependency whose streams may change.
+//! seed on every platform, without pulling in a dependency whose streams may change. It is
+//! the workspace's one generator: vla-models draws its noise and synthesized weights from it.
 
-pub(crate) struct SplitMix64(u64);
+pub struct SplitMix64(u64);
 
 impl SplitMix64 {
-    pub(crate) fn new(seed: u64) -> Self {
+    pub fn new(seed: u64) -> Self {
         Self(seed)
     }
 
-    pub(crate) fn next_u64(&mut self) -> u64 {
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -17,7 +18,7 @@ impl SplitMix64 {
     }
 
     /// Uniform in [0, 1) with 53 bits of precision.
-    pub(crate) fn next_f64(&mut self) -> f64 {
+    pub fn next_f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
 }

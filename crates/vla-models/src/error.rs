@@ -36,6 +36,14 @@ pub enum Error {
     MissingToken { token: String },
     #[error("invalid input `{field}`: {message}")]
     InvalidInput { field: String, message: String },
+    /// A family's load failing, with the directory and the family it was read as.
+    #[error("loading {family} from {}", path.display())]
+    Load {
+        family: &'static str,
+        path: PathBuf,
+        #[source]
+        source: Box<Error>,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

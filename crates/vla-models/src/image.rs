@@ -1,7 +1,7 @@
 //! Images as policies take them, and the OpenVLA-style pixel preprocessing: TensorFlow's
 //! antialiased Lanczos-3 resize and the 90 %-area centre crop (`crop_and_resize`, bilinear);
-//! Pillow's bicubic resize for the torchvision/timm pipelines (CogACT); Pillow's bilinear and
-//! openpi's resize-with-pad (π0).
+//! Pillow's resampling, bit-exact: bicubic for the torchvision/timm pipelines (CogACT),
+//! Lanczos and bicubic for LLaVA-VLA's canvas, bilinear with openpi's resize-with-pad (π0).
 
 use crate::{Error, Result};
 
@@ -110,41 +110,56 @@ pub fn center_crop(img: &RgbImage, crop_scale: f64) -> RgbImage {
 /// Fixed-point bits of Pillow's 8-bit resampling coefficients (`32 - 8 - 2`).
 const PIL_PRECISION_BITS: u32 = 22;
 
-/// Pillow's bicubic kernel (`a = -0.5`, support 2).
-fn pil_bicubic(x: f64) -> f64 {
-    const A: f64 = -0.5;
-    let x = x.abs();
-    if x < 1.0 {
-        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
-    } else if x < 2.0 {
-        (((x - 5.0) * x + 8.0) * x - 4.0) * A
-    } else {
-        0.0
+/// Pillow's resampling filters.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PilFilter {
+    Bilinear,
+    Bicubic,
+    Lanczos,
+}
+
+impl PilFilter {
+    fn support(self) -> f64 {
+        match self {
+            Self::Bilinear => 1.0,
+            Self::Bicubic => 2.0,
+            Self::Lanczos => 3.0,
+        }
+    }
+
+    /// Pillow's kernels: the triangle, the bicubic with `a = -0.5`, and Lanczos-3 on
+    /// `[-3, 3)` (Pillow's bounds, unlike TensorFlow's symmetric ones in [`resize_lanczos3`]).
+    fn eval(self, x: f64) -> f64 {
+        let sinc = |x: f64| if x == 0.0 { 1.0 } else { (x * std::f64::consts::PI).sin() / (x * std::f64::consts::PI) };
+        match self {
+            Self::Bilinear => {
+                let x = x.abs();
+                if x < 1.0 { 1.0 - x } else { 0.0 }
+            }
+            Self::Bicubic => {
+                const A: f64 = -0.5;
+                let x = x.abs();
+                if x < 1.0 {
+                    ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+                } else if x < 2.0 {
+                    (((x - 5.0) * x + 8.0) * x - 4.0) * A
+                } else {
+                    0.0
+                }
+            }
+            Self::Lanczos if (-3.0..3.0).contains(&x) => sinc(x) * sinc(x / 3.0),
+            Self::Lanczos => 0.0,
+        }
     }
 }
 
-/// Pillow's bilinear (triangle) kernel, support 1.
-fn pil_triangle(x: f64) -> f64 {
-    let x = x.abs();
-    if x < 1.0 { 1.0 - x } else { 0.0 }
-}
-
-/// A Pillow resampling filter: kernel and support.
-#[derive(Clone, Copy)]
-struct PilKernel {
-    f: fn(f64) -> f64,
-    support: f64,
-}
-
-const BICUBIC: PilKernel = PilKernel { f: pil_bicubic, support: 2.0 };
-const BILINEAR: PilKernel = PilKernel { f: pil_triangle, support: 1.0 };
-
 /// Per output index: first input index and fixed-point weights, as Pillow's
 /// `precompute_coeffs` + `normalize_coeffs_8bpc` (the support widens by the scale when shrinking).
-fn pil_taps(input: usize, output: usize, kernel: PilKernel) -> Vec<(usize, Vec<i64>)> {
+fn pil_taps(input: usize, output: usize, filter: PilFilter) -> Vec<(usize, Vec<i64>)> {
     let scale = input as f64 / output as f64;
     let filterscale = scale.max(1.0);
-    let support = kernel.support * filterscale;
+    let support = filter.support() * filterscale;
+    // Pillow multiplies by the reciprocal; dividing rounds differently.
     let ss = 1.0 / filterscale;
     let one = (1i64 << PIL_PRECISION_BITS) as f64;
     (0..output)
@@ -153,7 +168,7 @@ fn pil_taps(input: usize, output: usize, kernel: PilKernel) -> Vec<(usize, Vec<i
             // C casts truncate toward zero; negative starts clamp to 0 either way.
             let lo = ((center - support + 0.5) as i64).max(0) as usize;
             let hi = ((center + support + 0.5) as i64).min(input as i64) as usize;
-            let w: Vec<f64> = (lo..hi).map(|j| (kernel.f)((j as f64 - center + 0.5) * ss)).collect();
+            let w: Vec<f64> = (lo..hi).map(|j| filter.eval((j as f64 - center + 0.5) * ss)).collect();
             let sum: f64 = w.iter().sum();
             let fixed = w
                 .iter()
@@ -192,28 +207,47 @@ fn pil_pass(src: &[u8], (w, h): (usize, usize), taps: &[(usize, Vec<i64>)], hori
     out
 }
 
-/// Resizes to `out_w x out_h` exactly as Pillow's `Image.resize(..., BICUBIC)` on an RGB image
-/// (what torchvision's `Resize` does to a PIL image): horizontal pass to u8, then vertical;
-/// a pass whose size does not change is skipped.
-pub fn resize_bicubic_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
-    resize_pil(img, out_w, out_h, BICUBIC)
-}
-
-/// As [`resize_bicubic_pil`] with Pillow's `BILINEAR` filter.
-pub fn resize_bilinear_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
-    resize_pil(img, out_w, out_h, BILINEAR)
-}
-
-fn resize_pil(img: &RgbImage, out_w: usize, out_h: usize, kernel: PilKernel) -> RgbImage {
-    let (w, h) = (img.width, img.height);
+/// The two separable passes, each rounded to u8, in the given order; a pass whose size does
+/// not change is skipped.
+fn resize_pil(img: &RgbImage, out_w: usize, out_h: usize, filter: PilFilter, vertical_first: bool) -> RgbImage {
+    let (mut w, mut h) = (img.width, img.height);
     let mut data = img.data.clone();
-    if out_w != w {
-        data = pil_pass(&data, (w, h), &pil_taps(w, out_w, kernel), true);
-    }
-    if out_h != h {
-        data = pil_pass(&data, (out_w, h), &pil_taps(h, out_h, kernel), false);
+    let order = if vertical_first { [false, true] } else { [true, false] };
+    for horizontal in order {
+        match horizontal {
+            true if out_w != w => {
+                data = pil_pass(&data, (w, h), &pil_taps(w, out_w, filter), true);
+                w = out_w;
+            }
+            false if out_h != h => {
+                data = pil_pass(&data, (w, h), &pil_taps(h, out_h, filter), false);
+                h = out_h;
+            }
+            _ => {}
+        }
     }
     RgbImage { width: out_w, height: out_h, data }
+}
+
+/// `Image.resize((w, h), filter)` on RGB, bit-exact with Pillow 13, which runs the vertical
+/// pass first when the width grows and the height shrinks (measured: the order changes the
+/// rounding), else the horizontal one (LLaVA-VLA's canvas).
+pub fn pil_resize(img: &RgbImage, w: usize, h: usize, filter: PilFilter) -> RgbImage {
+    resize_pil(img, w, h, filter, w > img.width && h < img.height)
+}
+
+/// Pillow's `Image.resize(..., BICUBIC)` on an RGB image (what torchvision's `Resize` does to
+/// a PIL image, CogACT), horizontal pass first whatever the sizes: as checked against Pillow
+/// on shrinking inputs. Unlike [`pil_resize`] it keeps that order when the width grows and
+/// the height shrinks (an open question: which order CogACT's reference takes there).
+pub fn resize_bicubic_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
+    resize_pil(img, out_w, out_h, PilFilter::Bicubic, false)
+}
+
+/// As [`resize_bicubic_pil`] with Pillow's `BILINEAR` filter (π0's resize-with-pad, whose
+/// sides scale alike, so the pass order never matters there).
+pub fn resize_bilinear_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
+    resize_pil(img, out_w, out_h, PilFilter::Bilinear, false)
 }
 
 /// openpi's `resize_with_pad` on uint8 images: keep the aspect ratio (sides truncated), Pillow

@@ -5,13 +5,16 @@
 
 pub mod checkpoint;
 pub mod decoder;
+pub mod ensemble;
 pub mod error;
 pub mod heads;
 pub mod image;
 pub mod nn;
 pub mod normalize;
 pub mod policies;
+pub mod probe;
 pub mod projector;
+pub mod rng;
 pub mod synth;
 pub mod vision;
 

@@ -9,6 +9,7 @@
 
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
+use crate::checkpoint::get_checked;
 use crate::nn::Linear;
 use serde::{Deserialize, Serialize};
 
@@ -220,11 +221,6 @@ fn parallel_len(field: &str, len: usize, n: usize) -> Result<()> {
     )))
 }
 
-/// Loads `name` under `vb` with an exact shape; errors name the full tensor path.
-fn tensor(vb: &VarBuilder, name: &str, shape: &[usize]) -> Result<Tensor> {
-    crate::checkpoint::get_checked(vb, shape, name)
-}
-
 fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
     crate::nn::linear_b(in_dim, out_dim, bias, vb)
 }
@@ -238,8 +234,8 @@ struct LayerNorm {
 
 impl LayerNorm {
     fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
-        let weight = tensor(&vb, "weight", &[dim])?.to_dtype(DType::F32)?;
-        let bias = tensor(&vb, "bias", &[dim])?.to_dtype(DType::F32)?;
+        let weight = get_checked(&vb, &[dim], "weight")?.to_dtype(DType::F32)?;
+        let bias = get_checked(&vb, &[dim], "bias")?.to_dtype(DType::F32)?;
         Ok(Self { weight, bias })
     }
 
@@ -296,7 +292,7 @@ fn layer_scale(vb: VarBuilder, dim: usize) -> Result<Tensor> {
     } else {
         "gamma"
     };
-    tensor(&vb, name, &[dim])
+    get_checked(&vb, &[dim], name)
 }
 
 fn scaled(xs: Tensor, scale: &Option<Tensor>) -> Result<Tensor> {
@@ -375,8 +371,8 @@ impl VisionTransformer {
         let d = cfg.embed_dim;
         let p = cfg.patch_size;
         let conv = vb.pp("patch_embed.proj");
-        let weight = tensor(&conv, "weight", &[d, 3, p, p])?.reshape((d, 3 * p * p))?;
-        let bias = tensor(&conv, "bias", &[d])?;
+        let weight = get_checked(&conv, &[d, 3, p, p], "weight")?.reshape((d, 3 * p * p))?;
+        let bias = get_checked(&conv, &[d], "bias")?;
         let pos_len = cfg.num_patches()
             + if cfg.no_embed_class {
                 0
@@ -391,12 +387,12 @@ impl VisionTransformer {
             patch_embed: Linear::packed(weight, Some(bias))?,
             cls_token: cfg
                 .class_token
-                .then(|| tensor(&vb, "cls_token", &[1, 1, d]))
+                .then(|| get_checked(&vb, &[1, 1, d], "cls_token"))
                 .transpose()?,
             reg_token: (cfg.reg_tokens > 0)
-                .then(|| tensor(&vb, "reg_token", &[1, cfg.reg_tokens, d]))
+                .then(|| get_checked(&vb, &[1, cfg.reg_tokens, d], "reg_token"))
                 .transpose()?,
-            pos_embed: tensor(&vb, "pos_embed", &[1, pos_len, d])?,
+            pos_embed: get_checked(&vb, &[1, pos_len, d], "pos_embed")?,
             blocks,
         })
     }

@@ -14,10 +14,12 @@ use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use serde::Deserialize;
 use common::{fixed_noise, fixture, load_png, noise_and_seed, NoiseSpec};
+use vla_models::checkpoint::convert_checkpoint;
+use vla_models::ensemble::AdaptiveEnsembler;
 use vla_models::heads::dit::{cosine_betas, ddim_timesteps, section_timesteps};
 use vla_models::heads::{SamplerKind, SamplingConfig};
 use vla_models::image::resize_bicubic_pil;
-use vla_models::policies::cogact::{convert_checkpoint, AdaptiveEnsembler, CogAct, CogactOptions};
+use vla_models::policies::cogact::{CogAct, CogactOptions, TORCH_LAYOUT};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 
 const TOL: f64 = 1e-4;
@@ -297,7 +299,7 @@ fn scratch(name: &str, with_pt: bool) -> Result<PathBuf> {
 fn the_converted_safetensors_form_predicts_identically() -> Result<()> {
     let dir = std::env::temp_dir().join(format!("vla-cogact-converted-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let shards = convert_checkpoint(&root().join("tiny"), &dir, 1 << 20)?;
+    let shards = convert_checkpoint(&root().join("tiny"), &dir, &TORCH_LAYOUT, 1 << 20)?;
     ensure!(!dir.join("checkpoints").exists() && dir.join("config.json").is_file());
     ensure!(shards.len() >= 2, "expected several 1 MiB shards, got {}", shards.len());
     let from_pt = load(&root().join("tiny"), SamplerKind::Ddim)?;
@@ -365,7 +367,7 @@ fn broken_checkpoints_and_bad_requests_give_clear_errors() -> Result<()> {
     ensure!(e.contains("bridge_orig") && e.contains("fractal20220817_data"), "{e}");
     // A converted form missing one tensor names it.
     let d = scratch("missing", false)?;
-    convert_checkpoint(&root().join("tiny"), &d, usize::MAX)?;
+    convert_checkpoint(&root().join("tiny"), &d, &TORCH_LAYOUT, usize::MAX)?;
     let shard = d.join("model-00001-of-00001.safetensors");
     let mut all = candle_core::safetensors::load(&shard, &Device::Cpu)?;
     all.remove("action_model.net.z_embedder.uncondition");

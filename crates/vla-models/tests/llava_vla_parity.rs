@@ -11,7 +11,8 @@ use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device};
 use serde::Deserialize;
 use common::{fixture, load_png};
-use vla_models::policies::llava_vla::{composite, pil_resize, BinTokenizer, LlavaOptions, LlavaVla, PilFilter};
+use vla_models::image::{pil_resize, PilFilter};
+use vla_models::policies::llava_vla::{composite, BinTokenizer, LlavaOptions, LlavaVla};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 
 const TOL: f32 = 1e-4;

@@ -7,8 +7,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use crate::overrides::{describe_param_error, UaorOverrides};
-use crate::safety::ActionSafety;
+use crate::request::overrides::{describe_param_error, UaorOverrides};
 
 /// The checkpoint spec of the built-in demo policy (synthesized, random weights).
 pub const DEMO_CHECKPOINT: &str = "builtin:demo";
@@ -99,7 +98,8 @@ impl Family {
     }
 }
 
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+/// A model's dtype, as configs (`dtype = "bf16"`) and flags (`--dtype bf16`) name it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum DtypeName {
     #[default]
@@ -116,6 +116,17 @@ impl DtypeName {
             DtypeName::F16 => candle_core::DType::F16,
         }
     }
+}
+
+/// What to do with a finite action outside the declared bounds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionSafety {
+    /// Clamp it to the nearest bound and report how many values were clamped.
+    #[default]
+    Clip,
+    /// Send no actions: answer an internal error naming the value and its bounds.
+    Refuse,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -199,7 +210,7 @@ pub fn parse_device(s: &str) -> Result<DeviceName, String> {
 impl ModelConfig {
     /// The model's default UaOR parameters (`None` = off).
     pub fn default_uaor(&self) -> Result<Option<uaor::Params>, crate::error::ServeError> {
-        self.uaor.apply(Some(&uaor::Params::default()), None, None)
+        self.uaor.model_defaults()
     }
 }
 

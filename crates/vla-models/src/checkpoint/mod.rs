@@ -1,4 +1,4 @@
-//! Checkpoint loading: where a checkpoint lives, and how its files are read.
+//! Checkpoints: where one lives, how its files are read, and how the converted form is written.
 //!
 //! - [`resolve`]: a local directory or `hf://org/repo[@revision]` (through the Hugging Face
 //!   cache; downloads only when online).
@@ -9,8 +9,11 @@
 //!   state dicts (`torch.save`), flat (OpenVLA-OFT heads) or nested (CogACT), f32/bf16/f16/i64;
 //!   [`find_oft_head`] / [`find_single_file`] locate them.
 //! - [`DatasetStatistics`] (OFT/CogACT `dataset_statistics.json`) and
-//!   [`load_openpi_norm_stats`] (π0 `assets/<id>/norm_stats.json`): normalization statistics.
+//!   [`load_openpi_norm_stats`] (π0 `assets/<id>/norm_stats.json`), [`RobotObsStats`] (CALVIN
+//!   `statistics.yaml`, LLaVA-VLA): normalization statistics.
 //! - [`load_tokenizer`] / [`token_id`]: `tokenizer.json`.
+//! - [`convert_checkpoint`]: a torch `.pt` checkpoint's inference tensors as safetensors
+//!   shards ([`ShardWriter`], which `synth` writes with too).
 //!
 //! Every failure is a typed [`crate::Error`] naming the file, tensor, key or token at fault.
 
@@ -19,10 +22,11 @@ mod stats;
 mod tokenizer;
 mod torch;
 mod weights;
+mod write;
 
 pub use resolve::{cache_repo_dir, parse_hf_spec, resolve, resolve_with, HfSpec, HubOptions};
 pub use stats::{
-    load_openpi_norm_stats, openpi_norm_stats_path, DatasetStatistics, DatasetStats, NormStats,
+    load_openpi_norm_stats, openpi_norm_stats_path, DatasetStatistics, DatasetStats, NormStats, RobotObsStats,
 };
 pub use tokenizer::{load_tokenizer, token_id, Tokenizer};
 pub use torch::{
@@ -31,3 +35,4 @@ pub use torch::{
 };
 pub use weights::{convert, get_checked, Weights, INDEX_FILE, SINGLE_FILE};
 pub(crate) use weights::zeroed_f32;
+pub use write::{convert_checkpoint, write_json, ShardWriter, TorchLayout};

@@ -1,10 +1,12 @@
 //! Normalization statistics: OpenVLA-OFT / CogACT `dataset_statistics.json` and openpi
-//! `assets/<asset_id>/norm_stats.json`, read into the same typed structs.
+//! `assets/<asset_id>/norm_stats.json`, read into the same typed structs; CALVIN's
+//! `statistics.yaml` (LLaVA-VLA's proprio normalization).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
+use yaml_rust2::{Yaml, YamlLoader};
 
 use crate::{Error, Result};
 
@@ -334,5 +336,95 @@ pub fn openpi_norm_stats_path(
             "{} has several assets; set the asset id to one of {ids:?}",
             assets.display()
         ))),
+    }
+}
+
+/// CALVIN `robot_obs` normalization: the first transform's mean and std.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RobotObsStats {
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+impl RobotObsStats {
+    /// Reads `robot_obs[0].mean/std`, `dim` values each, from CALVIN's `statistics.yaml`.
+    pub fn load(path: &Path, dim: usize) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.into(), source })?;
+        Self::from_yaml(path, &text, dim)
+    }
+
+    /// Only `robot_obs` is read, so the other entries may hold anything YAML does (Hydra
+    /// `_target_`s, `!!python/...` tags, which the loader keeps as plain nodes).
+    fn from_yaml(path: &Path, text: &str, dim: usize) -> Result<Self> {
+        let bad = |message: String| Error::Checkpoint { path: path.into(), message };
+        let docs = YamlLoader::load_from_str(text).map_err(|e| bad(format!("invalid YAML: {e}")))?;
+        let root = docs.first().unwrap_or(&Yaml::BadValue);
+        // CALVIN writes a list of transforms (the first normalizes); a bare mapping is taken as is.
+        let entry = match &root["robot_obs"] {
+            Yaml::Array(items) => items.first(),
+            Yaml::BadValue | Yaml::Null => None,
+            other => Some(other),
+        }
+        .ok_or_else(|| bad("no `robot_obs` entry".into()))?;
+        let list = |key: &str| -> Result<Vec<f64>> {
+            let Yaml::Array(items) = &entry[key] else { return Err(bad(format!("robot_obs[0] has no `{key}: [..]`"))) };
+            let number = |v: &Yaml| match v {
+                Yaml::Integer(n) => Some(*n as f64),
+                v => v.as_f64(),
+            };
+            items.iter().enumerate().map(|(i, v)| number(v).ok_or_else(|| bad(format!("robot_obs[0].{key}[{i}] is not a number")))).collect()
+        };
+        let (mean, std) = (list("mean")?, list("std")?);
+        if mean.len() != dim || std.len() != dim {
+            return Err(bad(format!("robot_obs mean/std need {dim} values, found {}/{}", mean.len(), std.len())));
+        }
+        Ok(Self { mean, std })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// CALVIN's own layout: flow lists wrapped over lines, ints among the floats, other
+    /// observations, and Python tags the reader must step over.
+    const CALVIN: &str = "robot_obs:
+  - _target_: calvin_models.calvin_agent.utils.transforms.NormalizeVector
+    mean: [0.039233, -0.118554, 0.507826,
+      1, -0.083069]
+    std: [0.150769, 0.1104 , 0.06253 , 2.883517,
+      0.126405]
+  - !!python/object:calvin.Other {mean: [9, 9]}
+scene_obs:
+  - _target_: calvin_models.calvin_agent.utils.transforms.NormalizeVector
+    mean: !!python/tuple [0.1, 0.2]
+act_min_bound: [-1.0, -1.0]
+";
+
+    fn parse(text: &str, dim: usize) -> std::result::Result<RobotObsStats, String> {
+        RobotObsStats::from_yaml(Path::new("/ckpt/statistics.yaml"), text, dim).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn calvin_statistics_read_the_first_robot_obs_transform() {
+        let s = parse(CALVIN, 5).unwrap();
+        assert_eq!(s.mean, vec![0.039233, -0.118554, 0.507826, 1.0, -0.083069]);
+        assert_eq!(s.std, vec![0.150769, 0.1104, 0.06253, 2.883517, 0.126405]);
+        let tagged = "robot_obs:\n  - !!python/object:calvin.NormalizeVector\n    mean: [1, 2]\n    std: [3, 4]\n";
+        assert_eq!(parse(tagged, 2).unwrap(), RobotObsStats { mean: vec![1.0, 2.0], std: vec![3.0, 4.0] });
+    }
+
+    #[test]
+    fn bad_statistics_name_the_file_and_the_key() {
+        for (text, want) in [
+            ("scene_obs: []\n", "no `robot_obs` entry"),
+            ("robot_obs:\n  - mean: [1, 2]\n", "robot_obs[0] has no `std: [..]`"),
+            ("robot_obs:\n  - mean: [1, x]\n    std: [1, 2]\n", "robot_obs[0].mean[1] is not a number"),
+            ("robot_obs:\n  - mean: [1, 2]\n    std: [1, 2, 3]\n", "need 2 values, found 2/3"),
+            ("robot_obs: [1, 2\n", "invalid YAML"),
+        ] {
+            let e = parse(text, 2).unwrap_err();
+            assert!(e.contains("/ckpt/statistics.yaml") && e.contains(want), "{e}");
+        }
     }
 }

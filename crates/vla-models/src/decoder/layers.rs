@@ -2,6 +2,7 @@
 
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
+use crate::checkpoint::get_checked;
 use crate::nn::Linear;
 
 use crate::nn::linear_b;
@@ -21,7 +22,7 @@ pub struct RmsNorm {
 impl RmsNorm {
     pub fn new(size: usize, eps: f64, arch: Arch, vb: VarBuilder) -> Result<Self> {
         let gemma = arch == Arch::Gemma;
-        let w = crate::nn::get(&vb, &[size], "weight")?;
+        let w = get_checked(&vb, &[size], "weight")?;
         let weight = if gemma { (w.to_dtype(DType::F32)? + 1.0)? } else { w };
         Ok(Self { weight, eps, gemma })
     }

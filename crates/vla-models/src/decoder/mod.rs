@@ -1,60 +1,28 @@
 //! One generic decoder for Llama-2, Qwen2 and Gemma (chosen by `config.json`), over input
-//! embeddings, with every mask kind, a KV cache, and the UaOR adapter on every layer.
-//!
-//! After each layer the adapter projects only the action rows through the final norm and
-//! LM head (the logit lens), hands their Action Entropy to the [`uaor::Controller`], and
-//! blends observation memory into the sub-layer the controller marks. With UaOR idle the
-//! loop is the plain forward: no projection, no copy.
+//! embeddings, with every mask kind, a KV cache, and the UaOR adapter ([`uaor`](self::uaor))
+//! on every layer. With UaOR idle the loop is the plain forward: no projection, no copy.
 
 mod config;
 mod layers;
 mod mask;
+mod uaor;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
 
+use crate::checkpoint::get_checked;
 use crate::nn::{Embedding, Head};
-use uaor::{Controller, Site};
+use ::uaor::Site;
 
 pub use config::{Activation, Arch, DecoderConfig};
 pub use layers::{Attention, DecoderLayer, Mlp, RmsNorm, Rotary};
 pub use mask::{pad_batch, AttentionMask, KvCache, MaskKind};
+pub use self::uaor::{Uaor, UaorSample};
+
+use self::uaor::HeadSource;
 
 use crate::{Error, Result};
-
-/// Wall nanoseconds the process spent in UaOR's own work inside decoder forwards (the logit
-/// lens with its entropies, and the reinjections), for benchmarks: an overhead timed where it
-/// runs, which a drifting VM does not blur as it blurs the difference of two forwards.
-static UAOR_NANOS: AtomicU64 = AtomicU64::new(0);
-
-/// Seconds spent so far in UaOR's work inside decoder forwards (see [`UAOR_NANOS`]).
-pub fn uaor_seconds() -> f64 {
-    UAOR_NANOS.load(Ordering::Relaxed) as f64 / 1e9
-}
-
-thread_local! {
-    static IN_UAOR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Runs `f`, adding its wall time to [`UAOR_NANOS`] unless an enclosing call already counts it
-/// (a layer recomputed for a current-layer injection holds its own reinjection).
-fn timed_uaor<T>(f: impl FnOnce() -> T) -> T {
-    struct Outermost(Instant);
-    impl Drop for Outermost {
-        fn drop(&mut self) {
-            UAOR_NANOS.fetch_add(self.0.elapsed().as_nanos() as u64, Ordering::Relaxed);
-            IN_UAOR.with(|c| c.set(false));
-        }
-    }
-    if IN_UAOR.with(|c| c.replace(true)) {
-        return f();
-    }
-    let _counted = Outermost(Instant::now());
-    f()
-}
 
 /// Where the LM head's weights come from.
 pub enum LmHead {
@@ -64,21 +32,6 @@ pub enum LmHead {
     Separate(VarBuilder<'static>),
     /// No head (e.g. π0's action expert); UaOR cannot measure entropy on such a decoder.
     Absent,
-}
-
-/// What the UaOR adapter needs of one sample.
-#[derive(Clone, Debug)]
-pub struct UaorSample {
-    /// Observation memory `O` `[N_o, d]` in the decoder's dtype; `None` = nothing to inject.
-    pub memory: Option<Tensor>,
-    /// Positions (within this forward's input) whose logits give the Action Entropy.
-    pub action_positions: Vec<usize>,
-}
-
-/// The per-forward UaOR state handed to the decoder.
-pub struct Uaor<'a> {
-    pub controller: &'a mut Controller,
-    pub samples: &'a [UaorSample],
 }
 
 /// One forward's inputs. Build with [`DecoderInput::new`] and the `with_*` methods.
@@ -138,33 +91,6 @@ struct LayerCtx {
     real_rows: Vec<Option<Tensor>>,
 }
 
-/// A sample's memory `O` with the retrieval's products on the model's kernels (the system BLAS
-/// where one serves Linears). Packing `O` into panels once per forward measured no faster than
-/// candle's GEMM at 702 × 1024 × 513 (4.6 vs 4.4 ms per product) and costs 1.9 ms.
-struct ModelMemory<'a>(&'a Tensor);
-
-impl uaor::Memory for ModelMemory<'_> {
-    fn tensor(&self) -> &Tensor {
-        self.0
-    }
-    fn scores(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        crate::nn::Linear::new(self.0.clone(), None).forward(x)
-    }
-    fn read(&self, s: &Tensor) -> candle_core::Result<Tensor> {
-        crate::nn::Linear::new(self.0.t()?, None).forward(s)
-    }
-}
-
-/// The builder the LM head was read from (`lm_head`, or `embed_tokens` when tied).
-#[derive(Clone)]
-struct HeadSource(VarBuilder<'static>);
-
-impl std::fmt::Debug for HeadSource {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "HeadSource({})", self.0.prefix())
-    }
-}
-
 #[derive(Clone, Debug)]
 pub struct Decoder {
     cfg: DecoderConfig,
@@ -193,7 +119,7 @@ impl Decoder {
         // A separate head first: packing it needs the plain copy beside the packed one for a
         // moment, which then stays below the peak of the loaded model.
         let separate = match &lm_head {
-            LmHead::Separate(h) => Some(Arc::new(Head::new(crate::nn::get(h, &[v, d], "weight")?)?)),
+            LmHead::Separate(h) => Some(Arc::new(Head::new(get_checked(h, &[v, d], "weight")?)?)),
             _ => None,
         };
         let head_source = match &lm_head {
@@ -203,7 +129,7 @@ impl Decoder {
         };
         let embed_tokens = match needs_embed {
             true => {
-                let weight = crate::nn::get(&vb.pp("embed_tokens"), &[v, d], "weight")?;
+                let weight = get_checked(&vb.pp("embed_tokens"), &[v, d], "weight")?;
                 Some(if tied { Embedding::tied(weight)? } else { Embedding::new(weight)? })
             }
             false => None,
@@ -278,31 +204,6 @@ impl Decoder {
         self.norm.forward(x)
     }
 
-    /// Runs UaOR's logit lens through a copy of the LM head in `dtype` (e.g. BF16 to halve
-    /// the bytes it reads per layer): an approximation, opt-in; the model's own dtype turns it
-    /// off. The logits that pick tokens keep the full head.
-    pub fn set_lens_dtype(&mut self, dtype: DType) -> Result<()> {
-        if dtype == self.dtype {
-            self.lens_head = None;
-            return Ok(());
-        }
-        let (v, d) = (self.cfg.vocab_size, self.cfg.hidden_size);
-        let weight = match &self.head_source {
-            Some(h) => crate::nn::get(&h.0.clone().set_dtype(dtype), &[v, d], "weight")?,
-            None => return Err(Error::Config("this decoder has no lm_head for a lens copy".into())),
-        };
-        self.lens_head = Some(Arc::new(Head::new(weight)?));
-        Ok(())
-    }
-
-    /// The lens' logits (f32 when the copy is in use).
-    fn lens_logits(&self, normed: &Tensor) -> Result<Tensor> {
-        match &self.lens_head {
-            Some(h) => Ok(h.forward(&normed.to_dtype(h.dtype())?)?.to_dtype(DType::F32)?),
-            None => self.logits(normed),
-        }
-    }
-
     /// Logits of already-normed hidden states.
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         let head = self.lm_head.as_ref().ok_or_else(|| Error::Config("this decoder has no lm_head".into()))?;
@@ -367,24 +268,14 @@ impl Decoder {
         x: &Tensor,
         past: Option<&(Tensor, Tensor)>,
         ctx: &LayerCtx,
-        mut uaor: Option<&mut Uaor>,
+        uaor: Option<&mut Uaor>,
     ) -> Result<(Tensor, (Tensor, Tensor))> {
-        let (mut out, kv) = self.layer_forward(l, x, past, ctx, uaor.as_deref())?;
-        if let Some(u) = uaor.as_deref_mut() {
-            if u.controller.any_wants_entropy(l) {
-                let recomputed = timed_uaor(|| -> Result<Option<Tensor>> {
-                    let entropies = self.lens_entropies(l, &out, u)?;
-                    match u.controller.observe(l, &entropies).into_iter().any(|r| r) {
-                        true => Ok(Some(self.layer_forward(l, x, past, ctx, Some(u))?.0)),
-                        false => Ok(None),
-                    }
-                })?;
-                if let Some(r) = recomputed {
-                    out = r;
-                }
-            }
-        }
-        Ok((out, kv))
+        let (out, kv) = self.layer_forward(l, x, past, ctx, uaor.as_deref())?;
+        let recomputed = match uaor {
+            Some(u) => self.consult(l, x, &out, past, ctx, u)?,
+            None => None,
+        };
+        Ok((recomputed.unwrap_or(out), kv))
     }
 
     fn layer_forward(
@@ -409,64 +300,5 @@ impl Decoder {
         let f = layer.mlp.forward(&h)?;
         let f = self.inject(l, Site::Ffn, &h, f, ctx, uaor)?;
         Ok(((x + f)?, kv))
-    }
-
-    /// Replaces, per marked sample, the sub-layer output `f` by its UaOR blend; others keep
-    /// `f` bit for bit.
-    fn inject(&self, l: usize, site: Site, x: &Tensor, f: Tensor, ctx: &LayerCtx, uaor: Option<&Uaor>) -> Result<Tensor> {
-        let Some(u) = uaor else { return Ok(f) };
-        if !u.controller.any_injection(l, site) {
-            return Ok(f);
-        }
-        timed_uaor(|| self.blend(l, site, x, f, ctx, u))
-    }
-
-    fn blend(&self, l: usize, site: Site, x: &Tensor, f: Tensor, ctx: &LayerCtx, u: &Uaor) -> Result<Tensor> {
-        let mut rows = Vec::with_capacity(f.dim(0)?);
-        for b in 0..f.dim(0)? {
-            let fb = f.get(b)?;
-            let memory = u.samples.get(b).and_then(|s| s.memory.as_ref());
-            rows.push(match (u.controller.injection(l, site, b), memory) {
-                (Some(p), Some(m)) => uaor::reinject(&x.get(b)?, &fb, &ModelMemory(m), ctx.real_rows[b].as_ref(), p)?,
-                _ => fb,
-            });
-        }
-        // One sample (a robot's request): no copy to stack.
-        match rows.len() {
-            1 => Ok(rows.remove(0).unsqueeze(0)?),
-            _ => Ok(Tensor::stack(&rows, 0)?),
-        }
-    }
-
-    /// Action Entropy of layer `l`'s output for the samples that want it: only their action
-    /// rows go through the final norm and LM head, in one projection for the batch.
-    fn lens_entropies(&self, l: usize, out: &Tensor, u: &Uaor) -> Result<Vec<Option<f32>>> {
-        let batch = out.dim(0)?;
-        let mut picked = Vec::new();
-        let mut spans = vec![None; batch];
-        let mut offset = 0;
-        for (b, span) in spans.iter_mut().enumerate() {
-            let positions = u.samples.get(b).map_or(&[][..], |s| &s.action_positions[..]);
-            if !u.controller.wants_entropy(l, b) || positions.is_empty() {
-                continue;
-            }
-            let idx: Vec<u32> = positions.iter().map(|&p| p as u32).collect();
-            picked.push(out.get(b)?.index_select(&Tensor::new(idx.as_slice(), &self.device)?, 0)?);
-            *span = Some((offset, idx.len()));
-            offset += idx.len();
-        }
-        if picked.is_empty() {
-            return Ok(spans.iter().map(|_| None).collect());
-        }
-        let logits = self.lens_logits(&self.norm.forward(&Tensor::cat(&picked, 0)?)?)?;
-        spans
-            .iter()
-            .enumerate()
-            .map(|(b, span)| {
-                let Some((start, n)) = *span else { return Ok(None) };
-                let k = u.controller.top_k(b);
-                Ok(Some(uaor::action_entropy(&logits.narrow(0, start, n)?, k)?))
-            })
-            .collect()
     }
 }

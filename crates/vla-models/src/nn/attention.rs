@@ -22,7 +22,7 @@ use crate::Result;
 /// Returns `[B, H, S, hd]`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>, f32_softmax: bool) -> Result<Tensor> {
     if let (Ok((b, h, s, hd)), Ok(t)) = (q.dims4(), k.dim(2)) {
-        super::count_matmul(2 * b * h * s, t, hd);
+        crate::probe::count_matmul(2 * b * h * s, t, hd);
         // Neither path takes empty rows (candle's softmax panics on them): no queries or
         // no head width is an empty answer; queries over no keys have no softmax at all.
         if s == 0 || hd == 0 {

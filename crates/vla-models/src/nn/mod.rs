@@ -9,29 +9,12 @@ pub mod simd;
 
 pub use attention::{attention, attention_ops, repeat_kv};
 
-use std::sync::atomic::{AtomicU64, Ordering};
-
-/// Multiply-add FLOPs (2 per MAC) run by every `Linear` and [`attention`] of the process, for
-/// benchmarks' achieved-GFLOP/s figures; one relaxed add per call.
-static MATMUL_FLOPS: AtomicU64 = AtomicU64::new(0);
-
-pub fn matmul_flops() -> u64 {
-    MATMUL_FLOPS.load(Ordering::Relaxed)
-}
-
-pub(crate) fn count_matmul(m: usize, n: usize, k: usize) {
-    MATMUL_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
-}
-
+use crate::probe::count_matmul;
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
 
 use crate::checkpoint::get_checked;
 use crate::Result;
-
-pub fn get(vb: &VarBuilder, shape: &[usize], name: &str) -> Result<Tensor> {
-    get_checked(vb, shape, name)
-}
 
 /// `f` on the dense f32 values of a CPU f32 tensor (made contiguous first), borrowed from its
 /// storage: the fused kernels' way in, without candle's copy out.
@@ -46,8 +29,8 @@ pub(crate) fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle
 
 /// `Linear` from `weight` `[out, in]` and, when `bias`, `bias` `[out]`.
 pub fn linear_b(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
-    let w = get(&vb, &[out, inp], "weight")?;
-    let b = if bias { Some(get(&vb, &[out], "bias")?) } else { None };
+    let w = get_checked(&vb, (out, inp), "weight")?;
+    let b = if bias { Some(get_checked(&vb, out, "bias")?) } else { None };
     Ok(Linear::packed(w, b)?)
 }
 
@@ -57,7 +40,7 @@ pub fn linear(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
 
 /// torch `LayerNorm` (weight and bias).
 pub fn layer_norm(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
-    Ok(LayerNorm::new(get(&vb, &[size], "weight")?, get(&vb, &[size], "bias")?, eps))
+    Ok(LayerNorm::new(get_checked(&vb, size, "weight")?, get_checked(&vb, size, "bias")?, eps))
 }
 
 /// torch's `Linear` (`x · wᵀ + b`): candle's, the opt-in system BLAS ([`blas`]) for CPU f32,

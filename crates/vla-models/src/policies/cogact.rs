@@ -7,11 +7,11 @@
 //!
 //! Checkpoints: the official layout (`config.json`, `dataset_statistics.json`, exactly one
 //! `checkpoints/*.pt` with the nested `model.{vision_backbone, projector, llm_backbone,
-//! action_model}` dicts, read lazily) or its converted form ([`convert_checkpoint`]: the same
-//! names in mmapped safetensors shards), which takes precedence when present.
+//! action_model}` dicts, read lazily) or its converted form
+//! ([`crate::checkpoint::convert_checkpoint`] with [`TORCH_LAYOUT`]: the same names in
+//! safetensors shards), which takes precedence when present.
 
-use std::collections::{BTreeMap, VecDeque};
-use std::hash::{BuildHasher, Hasher};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -21,15 +21,15 @@ use uaor::{Controller, Params, SampleRequest, Trace};
 
 use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction, SamplingInfo};
 use crate::checkpoint::{
-    find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, Weights, INDEX_FILE,
-    SINGLE_FILE,
+    find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, TorchLayout, Weights,
+    INDEX_FILE, SINGLE_FILE,
 };
 use crate::decoder::{pad_batch, AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
 use crate::heads::{Dit, DitConfig, SamplerKind, SamplingConfig, SamplingPlan};
 use crate::image::{resize_bicubic_pil, RgbImage};
 use crate::normalize::{action_bounds, unnormalize_q01_q99_with_eps};
 use crate::projector::GeluMlp;
-use crate::synth::Rng;
+use crate::rng::{random_seed, Rng};
 use crate::vision::{pixels_from_rgb8, FusedBackbone, PixelNorm, PrismaticVisionConfig, VisionTransformer};
 use crate::{Error, Result};
 
@@ -40,10 +40,10 @@ const GRIPPER_DIM: usize = 6;
 /// SigLIP's is mean = std = 0.5.
 const DINO_NORM: PixelNorm = PixelNorm { mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] };
 const NORMS: [PixelNorm; 2] = [DINO_NORM, PixelNorm::SIGLIP];
-/// The `.pt` entry holding the per-component state dicts.
-const PT_ROOT: &str = "model";
-/// Components inference reads (`ema_diffusion` is not one of them).
-const COMPONENTS: [&str; 4] = ["vision_backbone", "projector", "llm_backbone", "action_model"];
+/// Where the official `.pt` keeps what inference reads: `checkpoints/*.pt`, the per-component
+/// state dicts under `model` (`ema_diffusion` is not one of the components).
+pub const TORCH_LAYOUT: TorchLayout =
+    TorchLayout { dir: "checkpoints", root: "model", components: &["vision_backbone", "projector", "llm_backbone", "action_model"] };
 
 /// The Prismatic registry entry of a base VLM.
 struct BaseVlm {
@@ -168,7 +168,7 @@ fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<VarBuilder<'st
     if dir.join(SINGLE_FILE).is_file() || dir.join(INDEX_FILE).is_file() {
         return Weights::open(dir)?.var_builder(dtype, dev);
     }
-    let ckpts = dir.join("checkpoints");
+    let ckpts = dir.join(TORCH_LAYOUT.dir);
     if !ckpts.is_dir() {
         return Err(Error::Checkpoint {
             path: dir.into(),
@@ -177,15 +177,13 @@ fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<VarBuilder<'st
     }
     let pt = find_single_file(ckpts, "pt")?;
     let archive = TorchArchive::open(&pt)?;
-    for c in COMPONENTS {
-        if !archive.has_prefix(&format!("{PT_ROOT}.{c}.")) {
-            return Err(Error::Checkpoint {
-                path: pt.clone(),
-                message: format!("no `{PT_ROOT}.{c}` state dict (CogACT needs {COMPONENTS:?})"),
-            });
+    let TorchLayout { root, components, .. } = TORCH_LAYOUT;
+    for c in components {
+        if !archive.has_prefix(&format!("{root}.{c}.")) {
+            return Err(Error::Checkpoint { path: pt.clone(), message: format!("no `{root}.{c}` state dict (CogACT needs {components:?})") });
         }
     }
-    archive.into_var_builder(Some(PT_ROOT), dtype, dev)
+    archive.into_var_builder(Some(root), dtype, dev)
 }
 
 fn vision_config(cfg: &CogactConfig, base: &BaseVlm) -> PrismaticVisionConfig {
@@ -258,11 +256,6 @@ fn dit_config(cfg: &CogactConfig, override_type: Option<&str>, token_size: usize
         dit = dit.with_args(args)?;
     }
     Ok(dit)
-}
-
-/// A seed for requests that bring none.
-fn random_seed() -> u64 {
-    std::collections::hash_map::RandomState::new().build_hasher().finish()
 }
 
 impl CogAct {
@@ -524,8 +517,8 @@ impl CogAct {
 }
 
 /// One request's Gaussian draws: the initial noise (explicit, or the seed's first draws), then
-/// DDPM's per-step noise from the same seeded stream. The stream is `synth::Rng`
-/// (SplitMix64 + Box-Muller), which the PyTorch reference ports, so a seed reproduces across both.
+/// DDPM's per-step noise from the same seeded stream ([`Rng`], which the PyTorch reference
+/// ports, so a seed reproduces across both).
 struct NoiseStream {
     first: Option<Vec<f32>>,
     rng: Rng,
@@ -558,135 +551,6 @@ impl Policy for CogAct {
     }
 }
 
-/// SimplerEnv's adaptive action ensemble, per session: for the current step it averages entry
-/// `n−1` of the chunk predicted `n−1` steps ago, …, entry 0 of the newest, weighted by
-/// `exp(α · cos(p_j, newest entry 0))`, normalized.
-#[derive(Clone, Debug)]
-pub struct AdaptiveEnsembler {
-    horizon: usize,
-    alpha: f64,
-    history: VecDeque<Vec<Vec<f64>>>,
-}
-
-impl AdaptiveEnsembler {
-    /// `horizon` chunks kept (SimplerEnv: 7 WidowX/Bridge, 2 Google robot), `alpha` 0.1 there.
-    pub fn new(horizon: usize, alpha: f64) -> Result<Self> {
-        if horizon == 0 || !alpha.is_finite() {
-            return Err(Error::Config(format!("ensemble horizon {horizon} must be >= 1 and alpha {alpha} finite")));
-        }
-        Ok(Self { horizon, alpha, history: VecDeque::with_capacity(horizon) })
-    }
-
-    pub fn reset(&mut self) {
-        self.history.clear();
-    }
-
-    /// Adds the newest chunk `[T][A]` and returns the action to execute now.
-    pub fn push(&mut self, chunk: Vec<Vec<f64>>) -> Result<Vec<f64>> {
-        if self.history.len() == self.horizon {
-            self.history.pop_front();
-        }
-        self.history.push_back(chunk);
-        let n = self.history.len();
-        let preds = self
-            .history
-            .iter()
-            .enumerate()
-            .map(|(j, c)| {
-                c.get(n - 1 - j).cloned().ok_or_else(|| Error::InvalidInput {
-                    field: "chunk".into(),
-                    message: format!("a chunk of {} actions cannot cover {n} ensemble steps", c.len()),
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let reference = &preds[n - 1];
-        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        let weights: Vec<f64> = preds
-            .iter()
-            .map(|p| {
-                let dot: f64 = p.iter().zip(reference).map(|(a, b)| a * b).sum();
-                (self.alpha * dot / (norm(p) * norm(reference) + 1e-7)).exp()
-            })
-            .collect();
-        let total: f64 = weights.iter().sum();
-        let dim = reference.len();
-        Ok((0..dim).map(|k| preds.iter().zip(&weights).map(|(p, w)| w / total * p.get(k).copied().unwrap_or(0.0)).sum()).collect())
-    }
-}
-
-/// Writes the converted form of `dir`'s `checkpoints/*.pt` into `out_dir`: the tensors of the
-/// four inference components, named `<component>.<name>`, in their stored dtypes, as
-/// `model-0000i-of-0000n.safetensors` shards of at most `max_shard_bytes` plus the HF index,
-/// with `config.json`, the statistics and tokenizer files copied when `out_dir` is another
-/// directory. `CogAct::load` prefers it (mmapped) over the `.pt` once present. Returns the
-/// shard paths.
-pub fn convert_checkpoint(dir: &Path, out_dir: &Path, max_shard_bytes: usize) -> Result<Vec<PathBuf>> {
-    let pt = find_single_file(dir.join("checkpoints"), "pt")?;
-    let archive = TorchArchive::open(&pt)?;
-    let root = format!("{PT_ROOT}.");
-    let keys: Vec<(String, usize)> = archive
-        .tensor_infos()
-        .iter()
-        .filter_map(|(k, info)| {
-            let name = k.strip_prefix(&root)?;
-            let keep = COMPONENTS.iter().any(|c| name.starts_with(&format!("{c}.")));
-            keep.then(|| (name.to_string(), info.shape.iter().product::<usize>() * info.dtype.size_in_bytes()))
-        })
-        .collect();
-    let shards = plan_shards(&keys, max_shard_bytes);
-    std::fs::create_dir_all(out_dir).map_err(|source| Error::Io { path: out_dir.into(), source })?;
-    let mut weight_map = serde_json::Map::new();
-    let mut paths = Vec::with_capacity(shards.len());
-    for (i, shard) in shards.iter().enumerate() {
-        let name = format!("model-{:05}-of-{:05}.safetensors", i + 1, shards.len());
-        let tensors = shard
-            .iter()
-            .map(|k| Ok((k.clone(), archive.get(&format!("{root}{k}"), &Device::Cpu)?)))
-            .collect::<Result<std::collections::HashMap<_, _>>>()?;
-        candle_core::safetensors::save(&tensors, out_dir.join(&name))?;
-        weight_map.extend(shard.iter().map(|k| (k.clone(), serde_json::Value::from(name.clone()))));
-        paths.push(out_dir.join(name));
-    }
-    let total: usize = keys.iter().map(|(_, b)| b).sum();
-    let index = serde_json::json!({"metadata": {"total_size": total}, "weight_map": weight_map});
-    crate::synth::write_json(&out_dir.join(INDEX_FILE), &index)?;
-    copy_metadata(dir, out_dir)?;
-    Ok(paths)
-}
-
-/// Makes a separate output directory loadable on its own (config, statistics, tokenizer).
-fn copy_metadata(dir: &Path, out_dir: &Path) -> Result<()> {
-    let same = dir.canonicalize().ok().zip(out_dir.canonicalize().ok()).is_some_and(|(a, b)| a == b);
-    if same {
-        return Ok(());
-    }
-    for f in ["config.json", "dataset_statistics.json", "tokenizer.json", "tokenizer_config.json", "special_tokens_map.json"] {
-        let src = dir.join(f);
-        if src.is_file() {
-            std::fs::copy(&src, out_dir.join(f)).map_err(|source| Error::Io { path: src.clone(), source })?;
-        }
-    }
-    Ok(())
-}
-
-/// Consecutive keys grouped so that each shard stays under `max_bytes` (a larger tensor gets
-/// its own shard).
-fn plan_shards(keys: &[(String, usize)], max_bytes: usize) -> Vec<Vec<String>> {
-    let mut shards: Vec<Vec<String>> = Vec::new();
-    let mut size = 0usize;
-    for (k, bytes) in keys {
-        if shards.is_empty() || (size + bytes > max_bytes && size > 0) {
-            shards.push(Vec::new());
-            size = 0;
-        }
-        if let Some(last) = shards.last_mut() {
-            last.push(k.clone());
-        }
-        size += bytes;
-    }
-    shards
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -698,20 +562,4 @@ mod tests {
         assert_eq!(sequential_name("llm_backbone.llm.lm_head.weight"), "llm_backbone.llm.lm_head.weight");
     }
 
-    #[test]
-    fn shards_respect_the_limit() {
-        let keys: Vec<(String, usize)> = [("a", 4), ("b", 4), ("c", 9), ("d", 1)].iter().map(|(k, b)| (k.to_string(), *b)).collect();
-        assert_eq!(plan_shards(&keys, 8), vec![vec!["a", "b"], vec!["c"], vec!["d"]]);
-    }
-
-    #[test]
-    fn ensemble_of_one_chunk_is_its_first_action_and_weights_favour_agreement() {
-        let mut e = AdaptiveEnsembler::new(2, 0.1).unwrap();
-        assert_eq!(e.push(vec![vec![1.0, 0.0], vec![5.0, 5.0]]).unwrap(), vec![1.0, 0.0]);
-        // Second step: entry 1 of the old chunk [5, 5] and entry 0 of the new [0, 1].
-        let got = e.push(vec![vec![0.0, 1.0], vec![0.0, 0.0]]).unwrap();
-        let (w_old, w_new) = ((0.1f64 * (5.0 / (50f64.sqrt() + 1e-7))).exp(), (0.1f64 * (1.0 / (1.0 + 1e-7))).exp());
-        let want = [5.0 * w_old / (w_old + w_new), (5.0 * w_old + w_new) / (w_old + w_new)];
-        assert!((got[0] - want[0]).abs() < 1e-12 && (got[1] - want[1]).abs() < 1e-12, "{got:?}");
-    }
 }

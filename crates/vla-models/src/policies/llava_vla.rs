@@ -13,9 +13,9 @@ use serde_json::Value;
 use uaor::{Controller, SampleRequest, Trace};
 
 use super::{Observation, Policy, PolicyInfo, PolicyTrace, Prediction, PredictOptions};
-use crate::checkpoint::{load_tokenizer, Tokenizer, Weights};
+use crate::checkpoint::{get_checked, load_tokenizer, RobotObsStats, Tokenizer, Weights};
 use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, KvCache, LmHead, Uaor, UaorSample};
-use crate::image::RgbImage;
+use crate::image::{pil_resize, PilFilter, RgbImage};
 use crate::projector::GeluMlp;
 use crate::vision::siglip_hf::{SiglipHf, SiglipVisionConfig};
 use crate::vision::{pixels_from_rgb8, PixelNorm};
@@ -124,47 +124,6 @@ fn decoder_config(raw: &Value) -> Result<DecoderConfig> {
     serde_json::from_value(v).map_err(|e| Error::Config(format!("llava_qwen language fields: {e}")))
 }
 
-/// CALVIN `robot_obs` normalization: the first entry's mean and std.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RobotObsStats {
-    pub mean: Vec<f64>,
-    pub std: Vec<f64>,
-}
-
-impl RobotObsStats {
-    /// Reads `robot_obs[0].mean/std` from CALVIN's `statistics.yaml` (flow lists, as CALVIN writes them).
-    pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.into(), source })?;
-        let bad = |m: &str| Error::Checkpoint { path: path.into(), message: m.into() };
-        let block = top_level_block(&text, "robot_obs").ok_or_else(|| bad("no `robot_obs` entry"))?;
-        // Only the first list item (`robot_obs[0]`).
-        let first = block.split("\n  -").next().unwrap_or(block);
-        let mean = flow_list(first, "mean").ok_or_else(|| bad("robot_obs[0] has no `mean: [..]`"))?;
-        let std = flow_list(first, "std").ok_or_else(|| bad("robot_obs[0] has no `std: [..]`"))?;
-        if mean.len() != PROPRIO_DIM || std.len() != PROPRIO_DIM {
-            return Err(bad(&format!("robot_obs mean/std need {PROPRIO_DIM} values, found {}/{}", mean.len(), std.len())));
-        }
-        Ok(Self { mean, std })
-    }
-}
-
-/// The text of a top-level YAML key's value (up to the next top-level key).
-fn top_level_block<'a>(text: &'a str, key: &str) -> Option<&'a str> {
-    let start = text.lines().position(|l| l.trim_end() == format!("{key}:"))?;
-    let offset: usize = text.lines().take(start + 1).map(|l| l.len() + 1).sum();
-    let rest = text.get(offset.min(text.len())..)?;
-    let end = rest.lines().position(|l| !l.is_empty() && !l.starts_with([' ', '-'])).map(|n| rest.lines().take(n).map(|l| l.len() + 1).sum());
-    Some(&rest[..end.unwrap_or(rest.len()).min(rest.len())])
-}
-
-/// `key: [a, b, ...]` inside `block` (the list may span lines).
-fn flow_list(block: &str, key: &str) -> Option<Vec<f64>> {
-    let at = block.find(&format!("{key}:"))?;
-    let open = at + block[at..].find('[')?;
-    let close = open + block[open..].find(']')?;
-    block[open + 1..close].split(',').map(|s| s.trim().parse().ok()).collect()
-}
-
 /// OpenVLA-style action tokenizer on the last 256 ids of the base vocabulary `vocab`.
 #[derive(Clone, Debug)]
 pub struct BinTokenizer {
@@ -200,117 +159,6 @@ impl BinTokenizer {
     }
 }
 
-/// PIL's resampling filters.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PilFilter {
-    Lanczos,
-    Bicubic,
-}
-
-/// PIL's 8-bit fixed point (`PRECISION_BITS = 32 - 8 - 2`).
-const PRECISION_BITS: u32 = 22;
-
-impl PilFilter {
-    fn support(self) -> f64 {
-        match self {
-            Self::Lanczos => 3.0,
-            Self::Bicubic => 2.0,
-        }
-    }
-
-    fn eval(self, x: f64) -> f64 {
-        let sinc = |x: f64| if x == 0.0 { 1.0 } else { (x * std::f64::consts::PI).sin() / (x * std::f64::consts::PI) };
-        match self {
-            Self::Lanczos if (-3.0..3.0).contains(&x) => sinc(x) * sinc(x / 3.0),
-            Self::Lanczos => 0.0,
-            Self::Bicubic => {
-                let (a, x) = (-0.5, x.abs());
-                if x < 1.0 {
-                    ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
-                } else if x < 2.0 {
-                    (((x - 5.0) * x + 8.0) * x - 4.0) * a
-                } else {
-                    0.0
-                }
-            }
-        }
-    }
-}
-
-/// Per output index: first input index and fixed-point weights (PIL `precompute_coeffs` +
-/// `normalize_coeffs_8bpc`).
-fn pil_coeffs(input: usize, output: usize, f: PilFilter) -> Vec<(usize, Vec<i64>)> {
-    let scale = input as f64 / output as f64;
-    let filterscale = scale.max(1.0);
-    let support = f.support() * filterscale;
-    // PIL multiplies by the reciprocal; dividing rounds differently.
-    let ss = 1.0 / filterscale;
-    (0..output)
-        .map(|xx| {
-            let center = (xx as f64 + 0.5) * scale;
-            // C's (int) truncates toward zero.
-            let xmin = ((center - support + 0.5) as i64).max(0) as usize;
-            let xmax = ((center + support + 0.5) as i64).min(input as i64).max(xmin as i64) as usize;
-            let w: Vec<f64> = (xmin..xmax).map(|x| f.eval((x as f64 - center + 0.5) * ss)).collect();
-            let ww: f64 = w.iter().sum();
-            let one = (1u64 << PRECISION_BITS) as f64;
-            let fixed = w
-                .iter()
-                .map(|&v| {
-                    let v = if ww != 0.0 { v / ww } else { v };
-                    if v < 0.0 { (-0.5 + v * one) as i64 } else { (0.5 + v * one) as i64 }
-                })
-                .collect();
-            (xmin, fixed)
-        })
-        .collect()
-}
-
-/// One separable pass over `lines` lines of `len` pixels; `at(line, i)` is the byte offset.
-fn pil_pass(src: &[u8], lines: usize, taps: &[(usize, Vec<i64>)], at: impl Fn(usize, usize) -> usize, out_at: impl Fn(usize, usize) -> usize, out: &mut [u8]) {
-    for line in 0..lines {
-        for (o, (lo, ks)) in taps.iter().enumerate() {
-            for c in 0..3 {
-                let acc = ks.iter().enumerate().fold(1i64 << (PRECISION_BITS - 1), |s, (k, w)| s + src[at(line, lo + k) + c] as i64 * w);
-                out[out_at(line, o) + c] = (acc >> PRECISION_BITS).clamp(0, 255) as u8;
-            }
-        }
-    }
-}
-
-/// `Image.resize((w, h), filter)` on RGB, bit-exact with PIL 13: two separable passes, each
-/// rounded to u8. PIL runs the vertical pass first when the width grows and the height
-/// shrinks (measured against PIL; the order changes the rounding), else horizontal first.
-pub fn pil_resize(img: &RgbImage, w: usize, h: usize, f: PilFilter) -> RgbImage {
-    if w > img.width && h < img.height {
-        let tall = pil_vertical(img, h, f);
-        pil_horizontal(&tall, w, f)
-    } else {
-        let wide = pil_horizontal(img, w, f);
-        pil_vertical(&wide, h, f)
-    }
-}
-
-fn pil_horizontal(img: &RgbImage, w: usize, f: PilFilter) -> RgbImage {
-    let (iw, ih) = (img.width, img.height);
-    if w == iw {
-        return img.clone();
-    }
-    let mut out = vec![0u8; w * ih * 3];
-    pil_pass(&img.data, ih, &pil_coeffs(iw, w, f), |y, x| (y * iw + x) * 3, |y, x| (y * w + x) * 3, &mut out);
-    RgbImage { width: w, height: ih, data: out }
-}
-
-fn pil_vertical(img: &RgbImage, h: usize, f: PilFilter) -> RgbImage {
-    let (iw, ih) = (img.width, img.height);
-    if h == ih {
-        return img.clone();
-    }
-    let mut out = vec![0u8; iw * h * 3];
-    pil_pass(&img.data, iw, &pil_coeffs(ih, h, f), |x, y| (y * iw + x) * 3, |x, y| (y * iw + x) * 3, &mut out);
-    RgbImage { width: iw, height: h, data: out }
-}
-
 /// Static (rows 0..167) over gripper (rows 167..334), each Lanczos-resized to 334×167.
 pub fn composite(static_img: &RgbImage, gripper: &RgbImage) -> RgbImage {
     let top = pil_resize(static_img, CAMERA_W, CAMERA_H, PilFilter::Lanczos);
@@ -343,7 +191,7 @@ impl LlavaVla {
         let tower = Self::load_tower(&cfg, &vb)?;
         let projector = Self::load_projector(tower.config().hidden_size, &vb)?;
         let d = text.hidden_size;
-        let newline = cfg.appends_newline()?.then(|| crate::nn::get(&vb.pp("model"), &[d], "image_newline")).transpose()?;
+        let newline = cfg.appends_newline()?.then(|| get_checked(&vb.pp("model"), d, "image_newline")).transpose()?;
         let head = if text.tied_embeddings()? { LmHead::Tied } else { LmHead::Separate(vb.pp("lm_head")) };
         let decoder = Decoder::new(&text, vb.pp("model"), head)?;
         let tokenizer = load_tokenizer(dir)?;
@@ -353,7 +201,7 @@ impl LlavaVla {
             Some(p) => p.clone(),
             None => dir.join(STATS_FILE),
         };
-        let stats = RobotObsStats::load(&stats_path)?;
+        let stats = RobotObsStats::load(&stats_path, PROPRIO_DIM)?;
         let info = PolicyInfo {
             family: "llava-vla".into(),
             cameras: CAMERAS.iter().map(|s| s.to_string()).collect(),

@@ -1,10 +1,14 @@
 //! Policies: one file per model family, each composing the shared modules with its own
-//! sequence assembly, all behind one [`Policy`] trait.
+//! sequence assembly, all behind one [`Policy`] trait; [`load`] picks the family of a
+//! checkpoint.
 
 pub mod cogact;
+mod family;
 pub mod llava_vla;
 pub mod openvla_oft;
 pub mod pi0;
+
+pub use family::{load, LoadChoices};
 
 use serde::{Deserialize, Serialize};
 use uaor::{Params, Trace};

@@ -28,7 +28,7 @@ use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, KvCach
 use crate::heads::flow_matching::{FlowMatchingConfig, FlowMatchingExpert, Prefix};
 use crate::image::resize_with_pad;
 use crate::nn::linear;
-use crate::synth::Rng;
+use crate::rng::{random_seed, Rng};
 use crate::vision::siglip_hf::{SiglipHf, SiglipVisionConfig};
 use crate::vision::{pixels_from_rgb8, PixelNorm};
 use crate::{Error, Result};
@@ -249,12 +249,6 @@ fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<(VarBuilder<'s
         return Err(Error::MissingTensor { name: format!("{embed}` or `{head}"), expected: shape });
     }
     Ok((vb.rename_f(move |name: &str| if name == embed { head.clone() } else { name.to_string() }), p))
-}
-
-/// A seed for requests that bring none.
-fn random_seed() -> u64 {
-    use std::hash::{BuildHasher, Hasher};
-    std::collections::hash_map::RandomState::new().build_hasher().finish()
 }
 
 fn invalid(i: usize, field: &str, message: String) -> Error {
@@ -500,7 +494,7 @@ impl Pi0 {
         Ok(PrefixOut { hidden, cache, valid, traces: controller.traces() })
     }
 
-    /// A request's initial noise: explicit, else `synth::Rng` normal draws of its seed (the
+    /// A request's initial noise: explicit, else [`Rng`] normal draws of its seed (the
     /// PyTorch reference ports the generator, so a seed reproduces across both).
     fn initial_noise(&self, o: &PredictOptions) -> Vec<f32> {
         let n = self.info.horizon * self.expert.config().action_dim;

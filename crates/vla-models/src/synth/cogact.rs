@@ -11,7 +11,8 @@ use candle_core::{DType, Tensor};
 use serde_json::{json, Value};
 
 use super::openvla_oft::{llama, llama_config, sizes, vit, vit_args};
-use super::{create_dir, write_json, write_llama_tokenizer, write_sharded, Size, TensorSet};
+use super::{create_dir, write_llama_tokenizer, write_sharded, Size, TensorSet};
+use crate::checkpoint::write_json;
 use crate::heads::DitConfig;
 use crate::Result;
 

@@ -6,7 +6,8 @@ use std::path::Path;
 use candle_core::DType;
 
 use super::openvla_oft::{llama, llama_config, LlamaSize};
-use super::{create_dir, write_json, Size, TensorSet};
+use super::{create_dir, Size, TensorSet};
+use crate::checkpoint::write_json;
 use crate::Result;
 
 pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {

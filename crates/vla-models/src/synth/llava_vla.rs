@@ -8,7 +8,8 @@ use std::path::Path;
 use candle_core::DType;
 use serde_json::{json, Value};
 
-use super::{create_dir, write_json, LayerShape, Size, TensorSet};
+use super::{create_dir, LayerShape, Size, TensorSet};
+use crate::checkpoint::write_json;
 use crate::{Error, Result};
 
 /// Qwen2's pre-tokenizer split.

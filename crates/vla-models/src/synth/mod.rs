@@ -14,6 +14,8 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde_json::{json, Value};
 
+use crate::checkpoint::{write_json, ShardWriter};
+use crate::rng::Rng;
 use crate::{Error, Result};
 
 /// Named preset sizes.
@@ -43,38 +45,6 @@ impl std::str::FromStr for Size {
             "7b-width" => Ok(Size::Width7b),
             other => Err(Error::Config(format!("size `{other}` is not one of tiny, bench, 7b-width"))),
         }
-    }
-}
-
-/// Seeded normal samples (SplitMix64 + Box-Muller): the same seed gives the same
-/// checkpoint on every machine.
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Self(seed ^ 0x5EED_0F_C0FFEE)
-    }
-
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-
-    pub fn normal(&mut self, n: usize, mean: f32, std: f32) -> Vec<f32> {
-        (0..n)
-            .map(|_| {
-                let (u1, u2) = (self.uniform(), self.uniform());
-                let z = (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
-                mean + std * z as f32
-            })
-            .collect()
     }
 }
 
@@ -141,26 +111,13 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Io { path: path.into(), source }
 }
 
-pub fn write_json(path: &Path, value: &Value) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|source| Error::Json { path: path.into(), source })?;
-    std::fs::write(path, text).map_err(io_err(path))
-}
-
 /// Writes `shards` as `model-0000i-of-0000n.safetensors` plus the HF index.
 pub fn write_sharded(dir: &Path, shards: Vec<HashMap<String, Tensor>>) -> Result<()> {
-    let n = shards.len();
-    let mut weight_map = serde_json::Map::new();
-    let mut total = 0usize;
-    for (i, shard) in shards.iter().enumerate() {
-        let name = format!("model-{:05}-of-{:05}.safetensors", i + 1, n);
-        for (k, t) in shard {
-            weight_map.insert(k.clone(), json!(name));
-            total += t.elem_count() * t.dtype().size_in_bytes();
-        }
-        candle_core::safetensors::save(shard, dir.join(&name))?;
+    let mut writer = ShardWriter::new(dir, shards.len());
+    for shard in &shards {
+        writer.write(shard)?;
     }
-    let index = json!({"metadata": {"total_size": total}, "weight_map": weight_map});
-    write_json(&dir.join("model.safetensors.index.json"), &index)
+    writer.finish().map(|_| ())
 }
 
 /// A Llama-style (SentencePiece BPE, byte fallback) `tokenizer.json`: `<unk>`, `<s>`,

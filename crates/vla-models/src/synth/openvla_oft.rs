@@ -8,7 +8,8 @@ use std::path::Path;
 use candle_core::{DType, Tensor};
 use serde_json::{json, Value};
 
-use super::{create_dir, write_json, write_llama_tokenizer, write_sharded, LayerShape, Size, TensorSet};
+use super::{create_dir, write_llama_tokenizer, write_sharded, LayerShape, Size, TensorSet};
+use crate::checkpoint::write_json;
 use crate::Result;
 
 pub(crate) struct VitSize {

@@ -8,7 +8,8 @@ use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, VarBuilder};
 use crate::nn::Linear;
 use serde::Deserialize;
 
-use crate::nn::{get, layer_norm, linear};
+use crate::checkpoint::get_checked;
+use crate::nn::{layer_norm, linear};
 use crate::{Error, Result};
 
 /// HF `SiglipVisionConfig` fields (others, e.g. `vision_use_head`, are ignored).
@@ -169,8 +170,8 @@ impl SiglipHf {
         let e = vb.pp("embeddings");
         let pe = e.pp("patch_embedding");
         let conv_cfg = Conv2dConfig { stride: p, ..Default::default() };
-        let patch = Conv2d::new(get(&pe, &[d, 3, p, p], "weight")?, Some(get(&pe, &[d], "bias")?), conv_cfg);
-        let pos = get(&e.pp("position_embedding"), &[cfg.num_patches(), d], "weight")?;
+        let patch = Conv2d::new(get_checked(&pe, &[d, 3, p, p], "weight")?, Some(get_checked(&pe, &[d], "bias")?), conv_cfg);
+        let pos = get_checked(&e.pp("position_embedding"), &[cfg.num_patches(), d], "weight")?;
         let layers = (0..num_layers).map(|i| EncoderLayer::new(cfg, vb.pp(format!("encoder.layers.{i}")))).collect::<Result<_>>()?;
         Ok(Self { cfg: cfg.clone(), patch, pos, layers, post_layernorm: None })
     }

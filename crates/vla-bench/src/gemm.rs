@@ -1,0 +1,183 @@
+//! `vla-bench gemm`: GEMM throughput (`x [M, K] · wᵀ`, a Linear) of candle's kernel, the
+//! opt-in system BLAS (plain, and with the weight packed once as the LM head is), our LM-head
+//! panels (`nn::panels`) and (with
+//! `--torch`) PyTorch, at a large probe shape that measures the
+//! cores' usable peak and at the shapes the policies run.
+
+use std::time::Instant;
+
+use candle_core::{Device, Module, Tensor};
+use serde_json::json;
+
+use vla_models::nn::panels::PanelWeight;
+
+use crate::{median, torch_baseline, BenchArgs};
+
+/// (M, K, N): the peak probe (a 7B layer's projection over 600 tokens), the 7B lens (56 action
+/// rows through a 32k head), the bench MLP and the bench lens.
+pub(crate) const SHAPES: [(usize, usize, usize); 4] = [(600, 4096, 4096), (56, 4096, 32000), (702, 1024, 2752), (56, 1024, 32064)];
+
+/// Median seconds of `f` over the bench's warm-up and iterations.
+fn time(a: &BenchArgs, device: &Device, f: impl Fn() -> candle_core::Result<Tensor>) -> anyhow::Result<f64> {
+    time_n(device, a.warmup, a.iters, f)
+}
+
+/// Median seconds of `f`, each call waited for on `device` (a GPU runs asynchronously).
+fn time_n(device: &Device, warmup: usize, iters: usize, f: impl Fn() -> candle_core::Result<Tensor>) -> anyhow::Result<f64> {
+    let mut times = Vec::new();
+    for i in 0..warmup + iters {
+        let t = Instant::now();
+        f()?;
+        device.synchronize()?;
+        if i >= warmup {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(median(times))
+}
+
+/// The faster of our f32 GEMMs at the probe shape on the bench's device: the Linear (the BLAS
+/// when active) and, on a CPU that runs them, the LM head's panels. That is the usable peak the
+/// policy benches divide their achieved rate by, and the rate UaOR's lens bound assumes.
+pub(crate) struct Probe {
+    x: Tensor,
+    lin: vla_models::nn::Linear,
+    panels: Option<PanelWeight>,
+}
+
+impl Probe {
+    pub(crate) fn new(device: &Device) -> anyhow::Result<Self> {
+        let (m, k, n) = SHAPES[0];
+        let (x, w) = (Tensor::randn(0f32, 1.0, (m, k), device)?, Tensor::randn(0f32, 1.0, (n, k), device)?);
+        let panels = match device.is_cpu() && PanelWeight::supported() {
+            true => Some(PanelWeight::pack(&w)?),
+            false => None,
+        };
+        Ok(Self { x, lin: vla_models::nn::Linear::new(w, None), panels })
+    }
+
+    /// GFLOP/s of one call.
+    pub(crate) fn once(&self) -> anyhow::Result<f64> {
+        self.median(0, 1)
+    }
+
+    fn median(&self, warmup: usize, iters: usize) -> anyhow::Result<f64> {
+        let (m, k, n) = SHAPES[0];
+        let linear = gflops(m, k, n, time_n(self.x.device(), warmup, iters, || self.lin.forward(&self.x))?);
+        let panels = match &self.panels {
+            Some(p) => gflops(m, k, n, time_n(self.x.device(), warmup, iters, || p.forward(&self.x))?),
+            None => 0.0,
+        };
+        Ok(linear.max(panels))
+    }
+}
+
+/// The probe's median GFLOP/s over 10 calls (after 2).
+pub(crate) fn probe_gflops(device: &Device) -> anyhow::Result<f64> {
+    Probe::new(device)?.median(2, 10)
+}
+
+/// Read bandwidth (GB/s) of the device: on a GPU a device-to-device copy of 512 MiB (bytes
+/// read and written), on the CPU both cores summing a 512 MiB buffer; best of 5. It bounds a
+/// few-row GEMM through a large weight.
+pub(crate) fn bandwidth_gbs(device: &Device) -> anyhow::Result<f64> {
+    if !device.is_cpu() {
+        let buf = Tensor::zeros(128 << 20, candle_core::DType::F32, device)?;
+        let s = time_n(device, 1, 5, || buf.copy())?;
+        return Ok(2.0 * (512 << 20) as f64 / s / 1e9);
+    }
+    let data = vec![1f32; 128 << 20];
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let chunk = data.len().div_ceil(threads);
+    let mut best = 0f64;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let sum: f32 = std::thread::scope(|s| {
+            // 16 independent sums, so the loop vectorizes and memory, not the adds, binds.
+            let sum16 = |c: &[f32]| {
+                let acc = c.chunks_exact(16).fold([0f32; 16], |mut acc, x| {
+                    acc.iter_mut().zip(x).for_each(|(a, v)| *a += v);
+                    acc
+                });
+                acc.iter().sum::<f32>()
+            };
+            let parts: Vec<_> = data.chunks(chunk).map(|c| s.spawn(move || sum16(c))).collect();
+            parts.into_iter().map(|h| h.join().unwrap_or(0.0)).sum()
+        });
+        std::hint::black_box(sum);
+        best = best.max(std::mem::size_of_val(data.as_slice()) as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    Ok(best)
+}
+
+fn gflops(m: usize, k: usize, n: usize, s: f64) -> f64 {
+    (2.0 * (m * k * n) as f64 / s / 1e9 * 10.0).round() / 10.0
+}
+
+pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
+    let torch = if a.torch { torch_baseline("bench_gemm_torch.py", std::path::Path::new("-"), a, &[])? } else { Vec::new() };
+    let (dtype, device) = (a.dtype.dtype(), a.device()?);
+    let blas = vla_models::nn::blas::get()
+        .filter(|b| device.is_cpu() && (dtype == candle_core::DType::F32 || (dtype == candle_core::DType::BF16 && b.has_bf16())));
+    for (m, k, n) in SHAPES {
+        let x = Tensor::randn(0f32, 1.0, (m, k), &device)?.to_dtype(dtype)?;
+        let w = Tensor::randn(0f32, 1.0, (n, k), &device)?.to_dtype(dtype)?;
+        // candle_nn::Linear's own 2-D path: a matmul against the transposed view.
+        let candle_s = time(a, &device, || x.matmul(&w.t()?))?;
+        let blas_s = match blas {
+            Some(b) => Some(time(a, &device, || b.linear(&x, &w))?),
+            None => None,
+        };
+        // The LM head's form (`nn::Head`): packed once where the BLAS can.
+        let packed_s = match blas.filter(|b| b.can_pack(dtype)) {
+            Some(b) => {
+                let p = b.pack(&w)?;
+                Some(time(a, &device, || p.forward(&x))?)
+            }
+            None => None,
+        };
+        // The LM head's form without a BLAS: our panels (CPU f32, AVX2 + FMA).
+        // The pack is paid once per weight at load: timed once, on a fresh buffer as at load.
+        let (panels_s, pack_s) = match device.is_cpu() && dtype == candle_core::DType::F32 && PanelWeight::supported() {
+            true => {
+                let t0 = Instant::now();
+                let p = PanelWeight::pack(&w)?;
+                let pack_s = t0.elapsed().as_secs_f64();
+                (Some(time(a, &device, || p.forward(&x))?), Some(pack_s))
+            }
+            false => (None, None),
+        };
+        let name = format!("{m}x{k}x{n}");
+        let t = torch.iter().find(|r| r["config"] == name.as_str());
+        println!(
+            "{}",
+            json!({
+                "config": name, "dtype": format!("{:?}", a.dtype).to_lowercase(), "device": a.device, "threads": a.threads, "iters": a.iters,
+                "gflop": gflops(m, k, n, 1.0), "candle_s": candle_s, "candle_gflops": gflops(m, k, n, candle_s),
+                "blas_s": blas_s, "blas_gflops": blas_s.map(|s| gflops(m, k, n, s)),
+                "blas_packed_s": packed_s, "blas_packed_gflops": packed_s.map(|s| gflops(m, k, n, s)),
+                "panels_s": panels_s, "panels_gflops": panels_s.map(|s| gflops(m, k, n, s)),
+                "panels_pack_s": pack_s, "panels_pack_gbs": pack_s.map(|s| ((n * k * 4) as f64 / s / 1e8).round() / 10.0),
+                "torch_s": t.and_then(|r| r["median_s"].as_f64()), "torch_gflops": t.and_then(|r| r["gflops"].as_f64()),
+            })
+        );
+    }
+    attention_row(a, &device)
+}
+
+/// The decoder's attention at the bench size (`[1, 8, 702, 128]`, bidirectional): our
+/// `nn::attention` (the fused core on the CPU) against candle's op-by-op form.
+fn attention_row(a: &BenchArgs, device: &Device) -> anyhow::Result<()> {
+    let (h, s, hd) = (8, 702, 128);
+    let qkv: Vec<Tensor> = (0..3).map(|_| Tensor::randn(0f32, 1.0, (1, h, s, hd), device)?.to_dtype(a.dtype.dtype())).collect::<candle_core::Result<_>>()?;
+    let scale = 1.0 / (hd as f64).sqrt();
+    let run = |f: fn(&Tensor, &Tensor, &Tensor, f64, Option<&Tensor>, bool) -> vla_models::Result<Tensor>| {
+        time(a, device, || f(&qkv[0], &qkv[1], &qkv[2], scale, None, true).map_err(|e| candle_core::Error::Msg(e.to_string())))
+    };
+    let (ours, ops) = (run(vla_models::nn::attention)?, run(vla_models::nn::attention_ops)?);
+    let flops = 2.0 * 2.0 * (h * s * s * hd) as f64;
+    let r = |v: f64| (v * 1e5).round() / 1e5;
+    println!("{}", json!({"config": format!("attention_1x{h}x{s}x{hd}"), "dtype": format!("{:?}", a.dtype).to_lowercase(), "device": a.device,
+        "ours_s": r(ours), "candle_ops_s": r(ops), "ours_gflops": (flops / ours / 1e8).round() / 10.0, "ratio": (ours / ops * 1000.0).round() / 1000.0}));
+    Ok(())
+}

@@ -1,0 +1,125 @@
+//! What every front end shares: the app state and the predict path (model lookup → decode
+//! off the runtime → engine → timing and metrics).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use vla_models::policies::{PolicyInfo, Prediction};
+
+use crate::config::Limits;
+use crate::engine::{Engine, ModelHandle};
+use crate::error::{Code, ServeError, ServeResult};
+use crate::engine::metrics::Metrics;
+use crate::request::{decode, RequestInput};
+
+pub struct App {
+    pub engine: Arc<Engine>,
+    pub metrics: Arc<Metrics>,
+    pub limits: Limits,
+    pub auth_token: Option<String>,
+}
+
+/// Milliseconds per stage of one request.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Timing {
+    pub queue_ms: f64,
+    pub preprocess_ms: f64,
+    pub model_ms: f64,
+    pub total_ms: f64,
+    pub batch_size: usize,
+}
+
+pub struct Answer {
+    pub model: String,
+    pub info: Arc<PolicyInfo>,
+    pub prediction: Prediction,
+    pub timing: Timing,
+    /// Action values the safety gate clamped into the declared bounds.
+    pub clipped: usize,
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+impl App {
+    /// The deadline of a request: the client's, else the configured default.
+    pub fn deadline(&self, client: Option<Duration>, start: Instant) -> Option<Instant> {
+        let default = (self.limits.default_deadline_ms > 0).then(|| Duration::from_millis(self.limits.default_deadline_ms));
+        client.or(default).map(|d| start + d)
+    }
+
+    /// Checks a presented bearer token against the configured one.
+    pub fn authorize(&self, header: Option<&str>) -> ServeResult<()> {
+        let Some(token) = &self.auth_token else { return Ok(()) };
+        match header.and_then(|h| h.strip_prefix("Bearer ")) {
+            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Ok(()),
+            Some(_) => Err(ServeError::new(Code::Unauthenticated, "invalid bearer token")),
+            None => Err(ServeError::new(Code::Unauthenticated, "missing `authorization: Bearer <token>`")),
+        }
+    }
+
+    /// One predict request from any front end; `api` labels metrics.
+    pub async fn predict(&self, model: Option<&str>, input: RequestInput, client_deadline: Option<Duration>, api: &'static str) -> ServeResult<Answer> {
+        let start = Instant::now();
+        let label = model.filter(|m| !m.is_empty()).unwrap_or("").to_string();
+        let mut guard = CancelGuard { app: self, model: self.model_label(&label), api, armed: true };
+        let result = self.predict_inner(model, input, self.deadline(client_deadline, start), start).await;
+        guard.armed = false;
+        let name = result.as_ref().map(|a| a.model.clone()).unwrap_or(guard.model.clone());
+        let code = result.as_ref().map_or_else(|e| e.code.as_str(), |_| "ok");
+        self.metrics.request(&name, api, code, start.elapsed());
+        if let Err(e) = &result {
+            tracing::debug!(model = %name, api, code, error = %e, "request failed");
+        }
+        result
+    }
+
+    /// Metrics label for a failed lookup: the only model, or what the client named.
+    fn model_label(&self, asked: &str) -> String {
+        match self.engine.get(Some(asked).filter(|s| !s.is_empty())) {
+            Ok(m) => m.name.clone(),
+            Err(_) => "unknown".into(),
+        }
+    }
+
+    async fn predict_inner(&self, model: Option<&str>, input: RequestInput, deadline: Option<Instant>, start: Instant) -> ServeResult<Answer> {
+        let handle: Arc<ModelHandle> = self.engine.get(model)?.clone();
+        let info = handle.info()?;
+        let decode_info = info.clone();
+        let (obs, opts) = tokio::task::spawn_blocking(move || decode(input, &decode_info))
+            .await
+            .map_err(|e| ServeError::internal(format!("request decoding failed: {e}")))??;
+        let preprocess = start.elapsed();
+        let reply = handle.predict(obs, opts, deadline).await?;
+        let timing = Timing {
+            queue_ms: ms(reply.queue),
+            preprocess_ms: ms(preprocess),
+            model_ms: ms(reply.compute),
+            total_ms: ms(start.elapsed()),
+            batch_size: reply.batch_size,
+        };
+        Ok(Answer { model: handle.name.clone(), info, prediction: reply.prediction, timing, clipped: reply.clipped })
+    }
+}
+
+/// Counts a request whose caller went away (its future dropped) as `cancelled`.
+struct CancelGuard<'a> {
+    app: &'a App,
+    model: String,
+    api: &'static str,
+    armed: bool,
+}
+
+impl Drop for CancelGuard<'_> {
+    fn drop(&mut self) {
+        if self.armed {
+            self.app.metrics.request(&self.model, self.api, "cancelled", Duration::ZERO);
+        }
+    }
+}
+
+/// Compares without an early exit, so timing does not reveal the token's prefix.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
