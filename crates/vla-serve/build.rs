@@ -12,8 +12,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::env::set_var("PROTOC", protoc_bin_vendored::protoc_bin_path()?);
     }
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
-    tonic_prost_build::configure()
-        .file_descriptor_set_path(out.join("vla_v1_descriptor.bin"))
-        .compile_protos(&[proto], &[root])?;
+    tonic_prost_build::configure().file_descriptor_set_path(out.join("vla_v1_descriptor.bin")).compile_protos(&[proto], &[root])?;
     Ok(())
 }

@@ -81,15 +81,41 @@ fn rest_cases() -> Vec<(&'static str, Req, Want)> {
         ("JPEG sent as PNG", with(|b| b["images"][0] = json!({"png": b64(&full_jpeg)})), bad("images[0]")),
         ("truncated JPEG", with(|b| b["images"][0] = json!({"jpeg": b64(&truncated_jpeg)})), bad("images[0]")),
         ("PNG header claiming 100000x100000", with(|b| b["images"][0] = json!({"png": b64(&png_lying_about_its_size(100_000, 100_000))})), bad("images[0]")),
-        ("PNG header claiming 4096x4096 without the data", with(|b| b["images"][0] = json!({"png": b64(&png_lying_about_its_size(4096, 4096))})), bad("images[0]")),
+        (
+            "PNG header claiming 4096x4096 without the data",
+            with(|b| b["images"][0] = json!({"png": b64(&png_lying_about_its_size(4096, 4096))})),
+            bad("images[0]"),
+        ),
         ("two formats in one image", with(|b| b["images"][0] = json!({"png": b64(&png_bytes()), "jpeg": b64(&full_jpeg)})), bad("images[0]")),
-        ("one image for two cameras", with(|b| { b["images"].as_array_mut().unwrap().pop(); }), bad("images")),
+        (
+            "one image for two cameras",
+            with(|b| {
+                b["images"].as_array_mut().unwrap().pop();
+            }),
+            bad("images"),
+        ),
         ("three images for two cameras", with(|b| b["images"].as_array_mut().unwrap().push(json!({"png": b64(&png_bytes())}))), bad("images")),
-        ("raw pixels of the wrong length", with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 100]), "height": 224, "width": 224, "channels": 3})), bad("images[0].raw")),
-        ("raw image wider than the limit", with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 30]), "height": 1, "width": 10_000, "channels": 3})), bad("images[0].height")),
-        ("raw image claiming 2^32 x 2^32", with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 3]), "height": 1u64 << 32, "width": 1u64 << 32, "channels": 3})), bad("images[0].height")),
+        (
+            "raw pixels of the wrong length",
+            with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 100]), "height": 224, "width": 224, "channels": 3})),
+            bad("images[0].raw"),
+        ),
+        (
+            "raw image wider than the limit",
+            with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 30]), "height": 1, "width": 10_000, "channels": 3})),
+            bad("images[0].height"),
+        ),
+        (
+            "raw image claiming 2^32 x 2^32",
+            with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 3]), "height": 1u64 << 32, "width": 1u64 << 32, "channels": 3})),
+            bad("images[0].height"),
+        ),
         ("raw image of 0 rows", with(|b| b["images"][0] = json!({"raw": "", "height": 0, "width": 224, "channels": 3})), bad("images[0].height")),
-        ("raw image with 4 channels", with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 16]), "height": 2, "width": 2, "channels": 4})), bad("images[0].channels")),
+        (
+            "raw image with 4 channels",
+            with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 16]), "height": 2, "width": 2, "channels": 4})),
+            bad("images[0].channels"),
+        ),
         ("raw image without its height", with(|b| b["images"][0] = json!({"raw": b64(&[0u8; 12]), "width": 2})), bad("images[0].height")),
         ("proprio overflowing f32 (Inf)", with(|b| b["proprio"][2] = json!(1e39)), bad("proprio[2]")),
         ("proprio past f64", Req::Bytes(predict_body().to_string().replacen("\"proprio\":[", "\"proprio\":[1e400,", 1).into_bytes()), bad("proprio[0]")),
@@ -97,12 +123,30 @@ fn rest_cases() -> Vec<(&'static str, Req, Want)> {
         ("proprio too short", with(|b| b["proprio"] = json!([0.0, 0.0, 0.0])), bad("proprio")),
         ("proprio too long", with(|b| b["proprio"] = json!(vec![0.0; 9])), bad("proprio")),
         ("proprio of 100000 values", with(|b| b["proprio"] = json!(vec![0.0; 100_000])), bad("proprio")),
-        ("proprio missing", with(|b| { b.as_object_mut().unwrap().remove("proprio"); }), bad("proprio")),
+        (
+            "proprio missing",
+            with(|b| {
+                b.as_object_mut().unwrap().remove("proprio");
+            }),
+            bad("proprio"),
+        ),
         ("empty instruction", with(|b| b["instruction"] = json!("")), bad("instruction")),
         ("blank instruction", with(|b| b["instruction"] = json!(" \t\n")), bad("instruction")),
         ("1 MB instruction", with(|b| b["instruction"] = json!("a".repeat(1 << 20))), bad("instruction")),
-        ("instruction missing", with(|b| { b.as_object_mut().unwrap().remove("instruction"); }), bad("instruction")),
-        ("images missing", with(|b| { b.as_object_mut().unwrap().remove("images"); }), bad("images")),
+        (
+            "instruction missing",
+            with(|b| {
+                b.as_object_mut().unwrap().remove("instruction");
+            }),
+            bad("instruction"),
+        ),
+        (
+            "images missing",
+            with(|b| {
+                b.as_object_mut().unwrap().remove("images");
+            }),
+            bad("images"),
+        ),
         ("instruction of the wrong type", with(|b| b["instruction"] = json!(42)), bad("instruction")),
         ("images of the wrong type", with(|b| b["images"] = json!({"png": "x"})), bad("images")),
         ("trace of the wrong type", with(|b| b["trace"] = json!("yes")), bad("trace")),
@@ -208,7 +252,13 @@ fn act_cases() -> Vec<(&'static str, Req, Want)> {
         ("shape of the wrong rank", act_with(|b| b["full_image"] = numpy(&[0u8; 24], "|u1", &[2, 2, 2, 3])), bad("full_image.shape")),
         ("shape with negative dims", act_with(|b| b["full_image"]["shape"] = json!([-224, 224, 3])), bad("full_image.shape")),
         ("bad base64", act_with(|b| b["full_image"]["__numpy__"] = json!("@@@")), bad("full_image.__numpy__")),
-        ("full_image missing", act_with(|b| { b.as_object_mut().unwrap().remove("full_image"); }), bad("full_image")),
+        (
+            "full_image missing",
+            act_with(|b| {
+                b.as_object_mut().unwrap().remove("full_image");
+            }),
+            bad("full_image"),
+        ),
         ("wrist image not an array", act_with(|b| b["wrist_image"] = json!("pixels")), bad("wrist_image")),
         ("state with NaN", act_with(|b| b["state"] = numpy(&f8(&[0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), "<f8", &[8])), bad("state[1]")),
         ("state of the wrong length", act_with(|b| b["state"] = json!([0.0, 1.0])), bad("state")),
@@ -258,11 +308,16 @@ fn grpc_cases() -> Vec<(&'static str, pb::Observation, tonic::Code, &'static str
     vec![
         ("undecodable image", obs_with(|o| o.images[0] = encoded(pb::ImageFormat::Unspecified, b"garbage".to_vec())), InvalidArgument, "images[0]"),
         ("truncated PNG", obs_with(|o| o.images[1] = encoded(pb::ImageFormat::Png, png_data[..200].to_vec())), InvalidArgument, "images[1]"),
-        ("unknown image format", obs_with(|o| {
-            if let Some(pb::image::Data::Encoded(e)) = &mut o.images[0].data {
-                e.format = 77;
-            }
-        }), InvalidArgument, "images[0].format"),
+        (
+            "unknown image format",
+            obs_with(|o| {
+                if let Some(pb::image::Data::Encoded(e)) = &mut o.images[0].data {
+                    e.format = 77;
+                }
+            }),
+            InvalidArgument,
+            "images[0].format",
+        ),
         ("image with no data", obs_with(|o| o.images[0] = pb::Image { data: None }), InvalidArgument, "images[0]"),
         ("raw pixels of the wrong length", obs_with(|o| o.images[0] = raw_image(vec![0; 10], 224, 224, 3)), InvalidArgument, "images[0].raw"),
         ("raw image claiming 2^32-1 squared", obs_with(|o| o.images[0] = raw_image(vec![0; 3], u32::MAX, u32::MAX, 3)), InvalidArgument, "images[0].height"),
@@ -443,7 +498,9 @@ async fn malformed_protobuf_is_invalid_argument_and_the_server_keeps_serving() {
         let s = Server::demo().ready().await;
         let channel = tonic::transport::Channel::from_shared(s.grpc.clone()).unwrap().connect().await.unwrap();
         let mut raw = tonic::client::Grpc::new(channel);
-        for (name, bytes) in [("invalid wire type", vec![0x0f, 0xff, 0xff]), ("truncated field", vec![0x0a, 0x80]), ("length past the end", vec![0x0a, 0x7f, 0x01])] {
+        for (name, bytes) in
+            [("invalid wire type", vec![0x0f, 0xff, 0xff]), ("truncated field", vec![0x0a, 0x80]), ("length past the end", vec![0x0a, 0x7f, 0x01])]
+        {
             raw.ready().await.unwrap();
             let path = tonic::codegen::http::uri::PathAndQuery::from_static("/vla.v1.PolicyService/Predict");
             let e = raw.unary(tonic::Request::new(bytes), path, RawCodec).await.unwrap_err();

@@ -28,7 +28,10 @@ fn s(p: &Path) -> &str {
 fn setup(tmp: &Path) -> (PathBuf, String) {
     let ckpt = tmp.join("ckpt");
     ok(run(&["synth", "openvla-oft", "--size", "tiny", "--dtype", "f32", "--seed", "0", "--out", s(&ckpt)]));
-    let config = format!("# calibration test config\n[[models]]\nname = \"demo\"\ncheckpoint = \"{}\" # the tiny model\nnum_images = 2\n\n[models.uaor]\nalpha = 0.07\n", s(&ckpt));
+    let config = format!(
+        "# calibration test config\n[[models]]\nname = \"demo\"\ncheckpoint = \"{}\" # the tiny model\nnum_images = 2\n\n[models.uaor]\nalpha = 0.07\n",
+        s(&ckpt)
+    );
     (ckpt, config)
 }
 
@@ -50,7 +53,8 @@ fn bodies(dir: &Path) -> Vec<Value> {
         .iter()
         .map(|step| {
             let f: Value = serde_json::from_str(&std::fs::read_to_string(step.join("observation.json")).unwrap()).unwrap();
-            let images: Vec<Value> = f["images"].as_array().unwrap().iter().map(|n| json!({"png": b64(&std::fs::read(step.join(n.as_str().unwrap())).unwrap())})).collect();
+            let images: Vec<Value> =
+                f["images"].as_array().unwrap().iter().map(|n| json!({"png": b64(&std::fs::read(step.join(n.as_str().unwrap())).unwrap())})).collect();
             json!({"instruction": f["instruction"], "images": images, "proprio": f["proprio"], "trace": true, "uaor": {"trigger": "none"}})
         })
         .collect()
@@ -65,7 +69,22 @@ async fn record_through_server(config: &str, obs: &Path, tmp: &Path) {
         std::fs::write(&b, png(224, 224, 200 + i as u8)).unwrap();
         let p: Vec<String> = proprio(-0.1 * i as f32).iter().map(f32::to_string).collect();
         let grpc = server.grpc.clone();
-        let args = ["predict", "--server", &grpc, "--instruction", instruction, "--image", s(&a), "--image", s(&b), "--proprio", &p.join(","), "--json", "--record", s(obs)];
+        let args = [
+            "predict",
+            "--server",
+            &grpc,
+            "--instruction",
+            instruction,
+            "--image",
+            s(&a),
+            "--image",
+            s(&b),
+            "--proprio",
+            &p.join(","),
+            "--json",
+            "--record",
+            s(obs),
+        ];
         ok(run(&args));
     }
     assert_eq!(std::fs::read_dir(obs).unwrap().count(), 3, "one step folder per answered predict");
@@ -85,10 +104,28 @@ async fn calibrated_gamma_hits_the_target_rate_on_the_server() {
         std::fs::write(&cfg_path, &config).unwrap();
         let out_path = tmp.path().join("calibrated.toml");
         let target = 0.3;
-        let report: Value = serde_json::from_str(&ok(run(&["calibrate", "--config", s(&cfg_path), "--model", "demo", "--observations", s(&obs), "--target-rate", "0.3", "--out", s(&out_path), "--json", "--verify"]))).unwrap();
+        let report: Value = serde_json::from_str(&ok(run(&[
+            "calibrate",
+            "--config",
+            s(&cfg_path),
+            "--model",
+            "demo",
+            "--observations",
+            s(&obs),
+            "--target-rate",
+            "0.3",
+            "--out",
+            s(&out_path),
+            "--json",
+            "--verify",
+        ])))
+        .unwrap();
         let gamma = report["gamma"].as_f64().unwrap();
         let calibrated = std::fs::read_to_string(&out_path).unwrap();
-        assert!(calibrated.contains("# calibration test config") && calibrated.contains("# the tiny model") && calibrated.contains("alpha = 0.07"), "{calibrated}");
+        assert!(
+            calibrated.contains("# calibration test config") && calibrated.contains("# the tiny model") && calibrated.contains("alpha = 0.07"),
+            "{calibrated}"
+        );
 
         // The server reads the new γ and its entropies fire at the calibrated rate.
         let server = Server::with_config(&calibrated).ready().await;

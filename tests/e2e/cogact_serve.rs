@@ -90,21 +90,21 @@ async fn cogact_serves_the_reference_chunks_with_per_request_sampling() {
         let obs0 = &f.exp["observations"][0];
 
         // REST, UaOR off, the reference's initial noise.
-        let (st, r) = post(&http, &url, &rest_body(obs0, &n0, json!({"uaor": {"enabled": false}}))).await;
+        let (st, r) = post(http, url, &rest_body(obs0, n0, json!({"uaor": {"enabled": false}}))).await;
         assert_eq!(st, 200, "{r}");
         assert_eq!(r["shape"], json!([16, 7]));
         assert!(max_rel(&r["actions"], &case(obs0, "off")["actions"]) < 1e-4);
 
         // REST, UaOR on with the case's γ/α: the same chunk and the same decisions.
         let on = case(obs0, "entropy_g060_a005");
-        let (st, r) = post(&http, &url, &rest_body(obs0, &n0, json!({"uaor": {"gamma": 0.6, "alpha": 0.05}}))).await;
+        let (st, r) = post(http, url, &rest_body(obs0, n0, json!({"uaor": {"gamma": 0.6, "alpha": 0.05}}))).await;
         assert_eq!(st, 200, "{r}");
         assert!(max_rel(&r["actions"], &on["actions"]) < 1e-4);
         let injected: Vec<bool> = r["trace"]["layers"].as_array().unwrap().iter().map(|l| l["injected"].as_bool().unwrap()).collect();
         assert_eq!(json!(injected), on["injected"]);
 
         // gRPC, 5 DDIM steps at guidance 3 with the noise as a flat list.
-        let mut g = grpc_client(&s).await;
+        let mut g = grpc_client(s).await;
         let mut o = grpc_obs(obs0, 0);
         (o.noise, o.steps, o.guidance) = (n0.clone(), Some(5), Some(3.0));
         let c = g.predict(pb::PredictRequest { observation: Some(o) }).await.unwrap().into_inner().chunk.unwrap();
@@ -135,19 +135,19 @@ async fn bad_sampling_knobs_are_refused_by_field_and_the_model_keeps_serving() {
         let off = json!({"uaor": {"enabled": false}});
         let cases = [
             (rest_body(obs0, &n0[..100], off.clone()), "noise"),
-            (rest_body(obs0, &n0, json!({"uaor": {"enabled": false}, "steps": 0})), "steps"),
-            (rest_body(obs0, &n0, json!({"uaor": {"enabled": false}, "steps": 101})), "steps"),
+            (rest_body(obs0, n0, json!({"uaor": {"enabled": false}, "steps": 0})), "steps"),
+            (rest_body(obs0, n0, json!({"uaor": {"enabled": false}, "steps": 101})), "steps"),
             // 11 DDIM steps: no integer stride of the 100-step schedule gives exactly 11
             // (stride 9 gives 12, stride 10 gives 10); only the policy knows this.
-            (rest_body(obs0, &n0, json!({"uaor": {"enabled": false}, "steps": 11})), "steps"),
-            (rest_body(obs0, &n0, json!({"uaor": {"enabled": false}, "guidance": -1.0})), "guidance"),
+            (rest_body(obs0, n0, json!({"uaor": {"enabled": false}, "steps": 11})), "steps"),
+            (rest_body(obs0, n0, json!({"uaor": {"enabled": false}, "guidance": -1.0})), "guidance"),
         ];
         for (body, field) in cases {
-            let (st, r) = post(&http, &url, &body).await;
+            let (st, r) = post(http, url, &body).await;
             assert_eq!(st, 400, "{field}: {r}");
             assert_eq!(r["error"]["field"], field, "{r}");
         }
-        let (st, r) = post(&http, &url, &rest_body(obs0, &n0, off)).await;
+        let (st, r) = post(http, url, &rest_body(obs0, n0, off)).await;
         assert_eq!(st, 200);
         assert!(max_rel(&r["actions"], &case(obs0, "off")["actions"]) < 1e-4);
     })

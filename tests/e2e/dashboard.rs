@@ -25,7 +25,16 @@ fn chromium(url: &str, extra: &[&str]) -> String {
     let out = Command::new("timeout")
         .arg("90")
         .arg(CHROMIUM)
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+        ])
         .arg(format!("--user-data-dir={}", profile.path().display()))
         .args(["--virtual-time-budget=10000", "--window-size=1280,1100"])
         .args(extra)
@@ -54,7 +63,9 @@ fn points(svg: &str) -> Vec<(u64, f64, bool)> {
         .skip(1)
         .filter_map(|t| {
             let class = attr(t, "class")?;
-            class.starts_with("point").then(|| (attr(t, "data-layer").unwrap().parse().unwrap(), attr(t, "data-entropy").unwrap().parse().unwrap(), class.contains("triggered")))
+            class
+                .starts_with("point")
+                .then(|| (attr(t, "data-layer").unwrap().parse().unwrap(), attr(t, "data-entropy").unwrap().parse().unwrap(), class.contains("triggered")))
         })
         .collect()
 }

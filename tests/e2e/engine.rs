@@ -70,10 +70,14 @@ async fn different_instructions_are_not_batched_together_but_all_answer() {
                 b
             })
             .collect();
-        let calls: Vec<_> = bodies.iter().cloned().map(|b| {
-            let (c, url) = (c.clone(), url.clone());
-            tokio::spawn(async move { post(&c, &url, &b).await })
-        }).collect();
+        let calls: Vec<_> = bodies
+            .iter()
+            .cloned()
+            .map(|b| {
+                let (c, url) = (c.clone(), url.clone());
+                tokio::spawn(async move { post(&c, &url, &b).await })
+            })
+            .collect();
         let mut answers = Vec::new();
         for h in calls {
             let (status, v) = h.await.unwrap();

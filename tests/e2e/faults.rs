@@ -129,10 +129,13 @@ fn run_until_exit(cfg: &str) -> (std::process::ExitStatus, String) {
     }
 }
 
+/// Damages a checkpoint directory; returns the file it broke.
+type Damage = fn(&Path) -> PathBuf;
+
 #[test]
 fn a_truncated_or_corrupt_checkpoint_fails_start_up_naming_the_file() {
     let root = tempfile::tempdir().unwrap();
-    let cases: [(&str, fn(&Path) -> PathBuf); 4] = [
+    let cases: [(&str, Damage); 4] = [
         ("model-00001-of-00002.safetensors", |d| {
             let p = d.join("model-00001-of-00002.safetensors");
             truncate(&p);

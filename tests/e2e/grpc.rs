@@ -232,7 +232,11 @@ async fn predict_offline_over_grpc_and_over_rest_give_identical_answers() {
         std::fs::write(&a, &png_a).unwrap();
         std::fs::write(&b, &png_b).unwrap();
         let proprio = "0,0.1,-0.2,0.3,0,0,0.5,-0.5";
-        let common: Vec<String> = ["--instruction", INSTRUCTION, "--image"].iter().map(|s| s.to_string()).chain([a.display().to_string(), "--image".into(), b.display().to_string(), "--proprio".into(), proprio.into()]).collect();
+        let common: Vec<String> = ["--instruction", INSTRUCTION, "--image"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain([a.display().to_string(), "--image".into(), b.display().to_string(), "--proprio".into(), proprio.into()])
+            .collect();
         // The flags, and the same request as REST fields (`None`: the table output, CLI only).
         let cases: [(&[&str], Option<Value>); 5] = [
             (&["--json"], Some(json!({}))),
@@ -251,7 +255,12 @@ async fn predict_offline_over_grpc_and_over_rest_give_identical_answers() {
             // The server sends only actions inside the declared bounds (clipped by default).
             let offline = run(vec!["--checkpoint".into(), s.demo_checkpoint().display().to_string(), "--action-safety".into(), "clip".into()]);
             let remote = run(vec!["--server".into(), s.grpc.clone()]);
-            assert!(offline.status.success() && remote.status.success(), "{}\n{}", String::from_utf8_lossy(&offline.stderr), String::from_utf8_lossy(&remote.stderr));
+            assert!(
+                offline.status.success() && remote.status.success(),
+                "{}\n{}",
+                String::from_utf8_lossy(&offline.stderr),
+                String::from_utf8_lossy(&remote.stderr)
+            );
             assert!(!offline.stdout.is_empty());
             assert_eq!(String::from_utf8_lossy(&remote.stdout), String::from_utf8_lossy(&offline.stdout), "flags {extra:?}");
             let Some(fields) = rest_fields else { continue };
@@ -272,7 +281,8 @@ async fn predict_offline_over_grpc_and_over_rest_give_identical_answers() {
         let bad = std::process::Command::new(BIN).args(["predict", "--server", &s.grpc]).args(&common).args(["--gamma", "7"]).output().unwrap();
         assert!(!bad.status.success());
         assert!(String::from_utf8_lossy(&bad.stderr).contains("uaor.gamma"), "{}", String::from_utf8_lossy(&bad.stderr));
-        let bad = std::process::Command::new(BIN).args(["predict", "--checkpoint"]).arg(s.demo_checkpoint()).args(&common).args(["--gamma", "7"]).output().unwrap();
+        let bad =
+            std::process::Command::new(BIN).args(["predict", "--checkpoint"]).arg(s.demo_checkpoint()).args(&common).args(["--gamma", "7"]).output().unwrap();
         assert!(!bad.status.success());
         assert!(String::from_utf8_lossy(&bad.stderr).contains("--gamma (uaor.gamma)"), "offline names the flag: {}", String::from_utf8_lossy(&bad.stderr));
     })

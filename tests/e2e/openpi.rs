@@ -148,7 +148,8 @@ async fn pi0_serves_over_rest_and_grpc_with_a_masked_camera() {
         let obs = &exp["observations"][0];
         let case = |n: &str| obs["cases"].as_array().unwrap().iter().find(|c| c["name"] == n).unwrap().clone();
         let noise = candle_core::Tensor::read_npy(fixture_dir("pi0").join("obs0_noise.npy")).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let pngs: Vec<Vec<u8>> = obs["images"].as_array().unwrap().iter().map(|f| std::fs::read(fixture_dir("pi0").join(f.as_str().unwrap())).unwrap()).collect();
+        let pngs: Vec<Vec<u8>> =
+            obs["images"].as_array().unwrap().iter().map(|f| std::fs::read(fixture_dir("pi0").join(f.as_str().unwrap())).unwrap()).collect();
         // Two of three cameras (LIBERO): the right wrist is masked.
         let body = serde_json::json!({
             "instruction": obs["instruction"],

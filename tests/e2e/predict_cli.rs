@@ -31,10 +31,19 @@ fn predict_cmd(extra: &[&str]) -> Command {
     let p = fixtures().join("obs0_primary.png");
     let w = fixtures().join("obs0_wrist.png");
     let mut args = vec![
-        "predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction",
+        "predict",
+        "--checkpoint",
+        tiny.to_str().unwrap(),
+        "--instruction",
         "Pick up the black bowl between the plate and the ramekin and place it on the plate",
-        "--image", p.to_str().unwrap(), "--image", w.to_str().unwrap(),
-        "--proprio", "-0.052,0.241,1.187,3.121,-0.094,-0.083,0.0412,-0.0389", "--json", "--no-center-crop",
+        "--image",
+        p.to_str().unwrap(),
+        "--image",
+        w.to_str().unwrap(),
+        "--proprio",
+        "-0.052,0.241,1.187,3.121,-0.094,-0.083,0.0412,-0.0389",
+        "--json",
+        "--no-center-crop",
     ];
     args.extend_from_slice(extra);
     let mut cmd = Command::new(bin());
@@ -97,7 +106,11 @@ fn the_cpu_kernels_give_the_same_answer_to_rounding() {
         let mut cmd = predict_cmd(&args);
         cmd.env("VLA_SERVE_PANELS", panels).env("RUST_LOG", "vla_serve=debug").env_remove("VLA_SERVE_BLAS");
         let out = cmd.output().expect("run vla-serve");
-        let want = match panels { "off" => "candle", "head" => "panels-head", _ => "panels" };
+        let want = match panels {
+            "off" => "candle",
+            "head" => "panels-head",
+            _ => "panels",
+        };
         let log = strip_ansi(&String::from_utf8_lossy(&out.stderr));
         // Not where the CPU lacks AVX2 + FMA: there every setting runs candle's GEMM.
         if vla_models::nn::panels::PanelWeight::supported() {
@@ -123,8 +136,24 @@ fn bad_invocations_fail_with_a_message_naming_the_problem() {
     let img = fixtures().join("obs0_primary.png");
     let (tiny, img) = (tiny.to_str().unwrap(), img.to_str().unwrap());
     let none = run(&["predict", "--checkpoint", tiny, "--instruction", "x", "--proprio", "0,0,0,0,0,0,0,0", "--json"]);
-    let four = run(&["predict", "--checkpoint", tiny, "--instruction", "x", "--image", img, "--image", img, "--image", img,
-        "--image", img, "--proprio", "0,0,0,0,0,0,0,0", "--json"]);
+    let four = run(&[
+        "predict",
+        "--checkpoint",
+        tiny,
+        "--instruction",
+        "x",
+        "--image",
+        img,
+        "--image",
+        img,
+        "--image",
+        img,
+        "--image",
+        img,
+        "--proprio",
+        "0,0,0,0,0,0,0,0",
+        "--json",
+    ]);
     for out in [none, four] {
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
@@ -149,8 +178,21 @@ fn synthesized_checkpoint_predicts_in_the_official_layout() {
     let big = dir.join("big.png");
     image::RgbImage::from_fn(256, 256, |x, y| image::Rgb([x as u8, y as u8, 128])).save(&big).unwrap();
     let b = big.to_str().unwrap();
-    let args = ["predict", "--checkpoint", dir.to_str().unwrap(), "--instruction", "open the drawer", "--image", b, "--image", b,
-        "--proprio", "0,0,0,0,0,0,0,0", "--trace", "--json"];
+    let args = [
+        "predict",
+        "--checkpoint",
+        dir.to_str().unwrap(),
+        "--instruction",
+        "open the drawer",
+        "--image",
+        b,
+        "--image",
+        b,
+        "--proprio",
+        "0,0,0,0,0,0,0,0",
+        "--trace",
+        "--json",
+    ];
     let first = json_of(&run(&args));
     let again = json_of(&run(&args));
     assert_eq!(first, again, "predict is deterministic");
@@ -165,13 +207,35 @@ fn cogact_reproduces_a_chunk_from_its_initial_noise() {
     let o = &exp["observations"][0];
     let off = o["cases"].as_array().unwrap().iter().find(|c| c["name"] == "off").unwrap();
     let (tiny, img, noise) = (f.join("tiny"), f.join("obs0.png"), f.join("obs0_noise.npy"));
-    let out = json_of(&run(&["predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction", o["instruction"].as_str().unwrap(),
-        "--image", img.to_str().unwrap(), "--noise", noise.to_str().unwrap(), "--uaor", "off", "--json"]));
+    let out = json_of(&run(&[
+        "predict",
+        "--checkpoint",
+        tiny.to_str().unwrap(),
+        "--instruction",
+        o["instruction"].as_str().unwrap(),
+        "--image",
+        img.to_str().unwrap(),
+        "--noise",
+        noise.to_str().unwrap(),
+        "--uaor",
+        "off",
+        "--json",
+    ]));
     assert_eq!(out["actions"].as_array().unwrap().len(), 16);
     assert!(max_rel(&out["actions"], &off["actions"]) < 1e-4);
     // A wrong-shaped noise file is refused with its shape named.
-    let bad = run(&["predict", "--checkpoint", tiny.to_str().unwrap(), "--instruction", "x", "--image", img.to_str().unwrap(),
-        "--noise", f.join("../openvla-oft/expected.safetensors").to_str().unwrap(), "--json"]);
+    let bad = run(&[
+        "predict",
+        "--checkpoint",
+        tiny.to_str().unwrap(),
+        "--instruction",
+        "x",
+        "--image",
+        img.to_str().unwrap(),
+        "--noise",
+        f.join("../openvla-oft/expected.safetensors").to_str().unwrap(),
+        "--json",
+    ]);
     assert!(!bad.status.success());
 }
 
@@ -186,8 +250,23 @@ fn cogact_convert_writes_mmapable_shards_that_answer_identically() {
     }
     let (img, noise) = (f.join("obs0.png"), f.join("obs0_noise.npy"));
     let predict = |extra: &[&str]| {
-        let mut args = vec!["predict", "--checkpoint", dir.to_str().unwrap(), "--instruction", "Pick coke can", "--image", img.to_str().unwrap(),
-            "--noise", noise.to_str().unwrap(), "--gamma", "0.6", "--alpha", "0.05", "--trace", "--json"];
+        let mut args = vec![
+            "predict",
+            "--checkpoint",
+            dir.to_str().unwrap(),
+            "--instruction",
+            "Pick coke can",
+            "--image",
+            img.to_str().unwrap(),
+            "--noise",
+            noise.to_str().unwrap(),
+            "--gamma",
+            "0.6",
+            "--alpha",
+            "0.05",
+            "--trace",
+            "--json",
+        ];
         args.extend_from_slice(extra);
         json_of(&run(&args))
     };
@@ -213,7 +292,8 @@ fn check_dit_size_flag(dir: &Path, img: &Path) {
         std::fs::copy(dir.join(name), bare.join(name)).unwrap();
     }
     let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    for section in [cfg.as_object_mut().unwrap()] {
+    {
+        let section = cfg.as_object_mut().unwrap();
         section.remove("action_model_type");
         section.remove("action_model_args");
     }

@@ -15,7 +15,8 @@ fn adversarial_checkpoint(root: &Path, name: &str, bias: f32) -> PathBuf {
     let dir = root.join(name);
     let out = std::process::Command::new(BIN).args(["synth", "openvla-oft", "--size", "tiny", "--out"]).arg(&dir).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let head = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.to_string_lossy().contains("action_head--")).expect("an action head file");
+    let head =
+        std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.to_string_lossy().contains("action_head--")).expect("an action head file");
     let mut tensors = candle_core::safetensors::load(&head, &Device::Cpu).unwrap();
     let key = tensors.keys().find(|k| k.ends_with("fc2.bias")).cloned().expect("fc2.bias");
     let shape = tensors[&key].shape().clone();
@@ -47,7 +48,9 @@ async fn huge_and_nan_actions_are_clipped_or_refused_never_sent() {
         let root = tempfile::tempdir().unwrap();
         let huge = adversarial_checkpoint(root.path(), "huge", 1e6);
         let nan = adversarial_checkpoint(root.path(), "nan", f32::NAN);
-        let cfg = [model("huge_clip", &huge, "clip"), model("huge_refuse", &huge, "refuse"), model("nan_clip", &nan, "clip"), model("nan_refuse", &nan, "refuse")].concat();
+        let cfg =
+            [model("huge_clip", &huge, "clip"), model("huge_refuse", &huge, "refuse"), model("nan_clip", &nan, "clip"), model("nan_refuse", &nan, "refuse")]
+                .concat();
         let s = Server::with_config(&cfg).ready().await;
         let c = reqwest::Client::new();
         let url = format!("{}/v1/predict", s.rest);

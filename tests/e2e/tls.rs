@@ -53,7 +53,13 @@ async fn rest_and_grpc_speak_tls_with_the_configured_certificate() {
         // The token still applies over TLS.
         assert_eq!(c.post(format!("{rest}/v1/predict")).json(&predict_body()).send().await.unwrap().status(), 401);
         // Plaintext HTTP to the TLS port gets no answer; nor does a client that does not trust the certificate.
-        assert!(reqwest::Client::new().get(format!("{}/healthz", s.rest)).timeout(Duration::from_secs(5)).send().await.map(|r| r.status() != 200).unwrap_or(true));
+        assert!(reqwest::Client::new()
+            .get(format!("{}/healthz", s.rest))
+            .timeout(Duration::from_secs(5))
+            .send()
+            .await
+            .map(|r| r.status() != 200)
+            .unwrap_or(true));
         assert!(reqwest::Client::new().get(format!("{rest}/healthz")).timeout(Duration::from_secs(5)).send().await.is_err());
 
         // gRPC over TLS, trusting the same certificate.
@@ -89,7 +95,15 @@ fn a_missing_or_mismatched_certificate_fails_start_up_naming_the_file() {
     ];
     for (cert, key, want) in cases {
         let f = tempfile::Builder::new().suffix(".toml").tempfile().unwrap();
-        std::fs::write(f.path(), format!("[server]\nrest_addr = \"127.0.0.1:0\"\ngrpc_addr = \"127.0.0.1:0\"\ntls_cert = \"{}\"\ntls_key = \"{}\"\n{DEMO_MODEL}", cert.display(), key.display())).unwrap();
+        std::fs::write(
+            f.path(),
+            format!(
+                "[server]\nrest_addr = \"127.0.0.1:0\"\ngrpc_addr = \"127.0.0.1:0\"\ntls_cert = \"{}\"\ntls_key = \"{}\"\n{DEMO_MODEL}",
+                cert.display(),
+                key.display()
+            ),
+        )
+        .unwrap();
         let out = std::process::Command::new(BIN).args(["serve", "--config"]).arg(f.path()).env_remove("VLA_SERVE_CONFIG").output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{want}");

@@ -47,14 +47,7 @@ impl SampleState {
             p.validate_for(num_layers)?;
         }
         let window = req.params.as_ref().map_or((0, 0), |p| p.window_for(num_layers));
-        let mut state = Self {
-            params: req.params,
-            trace: req.trace,
-            window,
-            marked: vec![false; num_layers],
-            entropy: vec![None; num_layers],
-            fired: false,
-        };
+        let mut state = Self { params: req.params, trace: req.trace, window, marked: vec![false; num_layers], entropy: vec![None; num_layers], fired: false };
         state.plan_fixed_triggers(num_layers);
         Ok(state)
     }
@@ -62,10 +55,7 @@ impl SampleState {
     /// Whether `layer` may take a decision (inside the window, with a target in the stack).
     fn decides(&self, layer: usize, num_layers: usize) -> bool {
         let Some(p) = &self.params else { return false };
-        layer >= self.window.0
-            && layer <= self.window.1
-            && layer + 1 < num_layers
-            && layer + p.location.offset() < num_layers
+        layer >= self.window.0 && layer <= self.window.1 && layer + 1 < num_layers && layer + p.location.offset() < num_layers
     }
 
     /// `all` and `random` do not depend on entropy: their marks are known before layer 0.
@@ -97,11 +87,7 @@ impl SampleState {
 
     fn entropy_decides(&self, layer: usize, num_layers: usize) -> bool {
         match &self.params {
-            Some(p) => {
-                p.trigger == Trigger::Entropy
-                    && self.decides(layer, num_layers)
-                    && !(p.latch && self.fired)
-            }
+            Some(p) => p.trigger == Trigger::Entropy && self.decides(layer, num_layers) && !(p.latch && self.fired),
             None => false,
         }
     }
@@ -109,8 +95,7 @@ impl SampleState {
     /// Records `u` for `layer`; returns true when the decision recomputes `layer` itself.
     fn observe(&mut self, layer: usize, u: f32, num_layers: usize) -> bool {
         self.entropy[layer] = Some(u);
-        let fires = self.entropy_decides(layer, num_layers)
-            && self.params.as_ref().is_some_and(|p| u > p.gamma);
+        let fires = self.entropy_decides(layer, num_layers) && self.params.as_ref().is_some_and(|p| u > p.gamma);
         if !fires {
             return false;
         }
@@ -121,11 +106,8 @@ impl SampleState {
     }
 
     fn trace(&self) -> Option<Trace> {
-        self.trace.then(|| Trace {
-            layers: (0..self.marked.len())
-                .map(|l| LayerTrace { layer: l, entropy: self.entropy[l], injected: self.marked[l] })
-                .collect(),
-        })
+        self.trace
+            .then(|| Trace { layers: (0..self.marked.len()).map(|l| LayerTrace { layer: l, entropy: self.entropy[l], injected: self.marked[l] }).collect() })
     }
 }
 
@@ -138,10 +120,7 @@ pub struct Controller {
 impl Controller {
     /// Validates each sample's parameters against a stack of `num_layers`.
     pub fn new(num_layers: usize, requests: Vec<SampleRequest>) -> Result<Self> {
-        let samples = requests
-            .into_iter()
-            .map(|r| SampleState::new(num_layers, r))
-            .collect::<Result<Vec<_>>>()?;
+        let samples = requests.into_iter().map(|r| SampleState::new(num_layers, r)).collect::<Result<Vec<_>>>()?;
         Ok(Self { num_layers, samples })
     }
 
@@ -155,9 +134,7 @@ impl Controller {
 
     /// True when no sample needs any entropy or injection: the decoder runs plain.
     pub fn is_idle(&self) -> bool {
-        self.samples.iter().all(|s| {
-            !s.trace && s.params.as_ref().is_none_or(|p| p.trigger == Trigger::None)
-        })
+        self.samples.iter().all(|s| !s.trace && s.params.as_ref().is_none_or(|p| p.trigger == Trigger::None))
     }
 
     /// Whether sample `b` needs the logit lens after `layer`.
@@ -189,11 +166,7 @@ impl Controller {
     /// sample, whether `layer` must be recomputed with its injection (`current_*` locations).
     pub fn observe(&mut self, layer: usize, entropies: &[Option<f32>]) -> Vec<bool> {
         let n = self.num_layers;
-        self.samples
-            .iter_mut()
-            .zip(entropies)
-            .map(|(s, u)| u.is_some_and(|u| s.observe(layer, u, n)))
-            .collect()
+        self.samples.iter_mut().zip(entropies).map(|(s, u)| u.is_some_and(|u| s.observe(layer, u, n))).collect()
     }
 
     /// The per-sample traces (`None` for samples that did not ask for one).

@@ -217,8 +217,8 @@ mod tests {
             let mut row: Vec<f32> = (0..n).map(|_| next() * 20.0 - 10.0).collect();
             match case % 6 {
                 5 => row.iter_mut().step_by(3).for_each(|v| *v = f32::NAN), // NaN in every block
-                1 => row.iter_mut().for_each(|v| *v = (*v).round()), // ties everywhere
-                2 => row.iter_mut().take(300).for_each(|v| *v += 1e3), // top block at the start
+                1 => row.iter_mut().for_each(|v| *v = (*v).round()),        // ties everywhere
+                2 => row.iter_mut().take(300).for_each(|v| *v += 1e3),      // top block at the start
                 3 => {
                     row[0] = f32::NAN;
                     row[n / 2] = f32::INFINITY;

@@ -133,12 +133,7 @@ mod blend {
 
 /// The observation memory `O` from the parts `params.memory` selects, each `[n_i, d]` in
 /// input-embedding space. `None` when no selected part is present.
-pub fn build_memory(
-    parts: &MemoryParts,
-    vision: Option<&Tensor>,
-    proprio: Option<&Tensor>,
-    instruction: Option<&Tensor>,
-) -> Result<Option<Tensor>> {
+pub fn build_memory(parts: &MemoryParts, vision: Option<&Tensor>, proprio: Option<&Tensor>, instruction: Option<&Tensor>) -> Result<Option<Tensor>> {
     let chosen: Vec<&Tensor> = [(parts.vision, vision), (parts.proprio, proprio), (parts.instruction, instruction)]
         .into_iter()
         .filter_map(|(on, t)| if on { t } else { None })
@@ -148,10 +143,7 @@ pub fn build_memory(
     }
     let width = chosen[0].dim(D::Minus1)?;
     if chosen.iter().any(|t| t.dims().len() != 2 || t.dims()[1] != width) {
-        return Err(Error::InvalidParam {
-            field: "memory",
-            message: "memory parts must all be [n, d] with the same d".into(),
-        });
+        return Err(Error::InvalidParam { field: "memory", message: "memory parts must all be [n, d] with the same d".into() });
     }
     Ok(Some(Tensor::cat(&chosen, 0)?))
 }
@@ -264,7 +256,8 @@ mod tests {
                 (0..d).map(|k| (0..n_o).map(|j| sc[j] * ov[j * d + k] as f64).sum()).collect()
             })
             .collect();
-        let mean = |v: &dyn Fn(usize, usize) -> f64| real.iter().map(|&i| (0..d).map(|k| v(i as usize, k).abs()).sum::<f64>()).sum::<f64>() / (real.len() * d) as f64;
+        let mean =
+            |v: &dyn Fn(usize, usize) -> f64| real.iter().map(|&i| (0..d).map(|k| v(i as usize, k).abs()).sum::<f64>()).sum::<f64>() / (real.len() * d) as f64;
         let c = mean(&|i, k| fv[i * d + k] as f64) / (mean(&|i, k| g[i][k]) + RESCALE_EPS);
         for i in 0..s {
             for k in 0..d {

@@ -145,10 +145,7 @@ impl Params {
         }
         if let Some([start, end]) = self.window {
             if start > end {
-                return Err(Error::InvalidParam {
-                    field: "window",
-                    message: format!("start {start} is after end {end}"),
-                });
+                return Err(Error::InvalidParam { field: "window", message: format!("start {start} is after end {end}") });
             }
         }
         Ok(())
@@ -159,10 +156,7 @@ impl Params {
         self.validate()?;
         if let Some([_, end]) = self.window {
             if end >= num_layers {
-                return Err(Error::InvalidParam {
-                    field: "window",
-                    message: format!("end {end} is outside the {num_layers}-layer stack"),
-                });
+                return Err(Error::InvalidParam { field: "window", message: format!("end {end} is outside the {num_layers}-layer stack") });
             }
         }
         Ok(())

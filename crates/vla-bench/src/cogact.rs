@@ -10,7 +10,7 @@ use vla_models::policies::cogact::{CogAct, CogactOptions};
 use vla_models::policies::{Observation, PolicyTrace, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::{default_checkpoint, noise_images, median, report, BenchArgs};
+use crate::{default_checkpoint, median, noise_images, report, BenchArgs};
 
 fn injected(trace: &Option<uaor::Trace>) -> usize {
     trace.as_ref().map_or(0, |t| t.layers.iter().filter(|l| l.injected).count())

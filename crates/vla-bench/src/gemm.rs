@@ -117,8 +117,8 @@ fn gflops(m: usize, k: usize, n: usize, s: f64) -> f64 {
 pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_gemm_torch.py", std::path::Path::new("-"), a, &[])? } else { Vec::new() };
     let (dtype, device) = (a.dtype.dtype(), a.device()?);
-    let blas = vla_models::nn::blas::get()
-        .filter(|b| device.is_cpu() && (dtype == candle_core::DType::F32 || (dtype == candle_core::DType::BF16 && b.has_bf16())));
+    let blas =
+        vla_models::nn::blas::get().filter(|b| device.is_cpu() && (dtype == candle_core::DType::F32 || (dtype == candle_core::DType::BF16 && b.has_bf16())));
     for (m, k, n) in SHAPES {
         let x = Tensor::randn(0f32, 1.0, (m, k), &device)?.to_dtype(dtype)?;
         let w = Tensor::randn(0f32, 1.0, (n, k), &device)?.to_dtype(dtype)?;
@@ -165,19 +165,23 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     attention_row(a, &device)
 }
 
+/// `nn::attention`'s signature: `(q, k, v, scale, mask, f32_softmax)`.
+type AttentionFn = fn(&Tensor, &Tensor, &Tensor, f64, Option<&Tensor>, bool) -> vla_models::Result<Tensor>;
+
 /// The decoder's attention at the bench size (`[1, 8, 702, 128]`, bidirectional): our
 /// `nn::attention` (the fused core on the CPU) against candle's op-by-op form.
 fn attention_row(a: &BenchArgs, device: &Device) -> anyhow::Result<()> {
     let (h, s, hd) = (8, 702, 128);
     let qkv: Vec<Tensor> = (0..3).map(|_| Tensor::randn(0f32, 1.0, (1, h, s, hd), device)?.to_dtype(a.dtype.dtype())).collect::<candle_core::Result<_>>()?;
     let scale = 1.0 / (hd as f64).sqrt();
-    let run = |f: fn(&Tensor, &Tensor, &Tensor, f64, Option<&Tensor>, bool) -> vla_models::Result<Tensor>| {
-        time(a, device, || f(&qkv[0], &qkv[1], &qkv[2], scale, None, true).map_err(|e| candle_core::Error::Msg(e.to_string())))
-    };
+    let run = |f: AttentionFn| time(a, device, || f(&qkv[0], &qkv[1], &qkv[2], scale, None, true).map_err(|e| candle_core::Error::Msg(e.to_string())));
     let (ours, ops) = (run(vla_models::nn::attention)?, run(vla_models::nn::attention_ops)?);
     let flops = 2.0 * 2.0 * (h * s * s * hd) as f64;
     let r = |v: f64| (v * 1e5).round() / 1e5;
-    println!("{}", json!({"config": format!("attention_1x{h}x{s}x{hd}"), "dtype": format!("{:?}", a.dtype).to_lowercase(), "device": a.device,
-        "ours_s": r(ours), "candle_ops_s": r(ops), "ours_gflops": (flops / ours / 1e8).round() / 10.0, "ratio": (ours / ops * 1000.0).round() / 1000.0}));
+    println!(
+        "{}",
+        json!({"config": format!("attention_1x{h}x{s}x{hd}"), "dtype": format!("{:?}", a.dtype).to_lowercase(), "device": a.device,
+        "ours_s": r(ours), "candle_ops_s": r(ops), "ours_gflops": (flops / ours / 1e8).round() / 10.0, "ratio": (ours / ops * 1000.0).round() / 1000.0})
+    );
     Ok(())
 }

@@ -1,5 +1,5 @@
-//! `vla-bench llava-vla`: LLaVA-VLA at the bench size, the prefill (vision + prompt
-//! + first token) apart from the per-token decode of the other 34 action tokens with the KV
+//! `vla-bench llava-vla`: LLaVA-VLA at the bench size, the prefill (vision, prompt and
+//! first token) apart from the per-token decode of the other 34 action tokens with the KV
 //! cache, UaOR off / entropy / all. UaOR measures one row per step, so its lens costs one
 //! `d × V` product per layer and token.
 
@@ -10,7 +10,7 @@ use vla_models::policies::llava_vla::{LlavaOptions, LlavaVla};
 use vla_models::policies::{Observation, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::{apply_lens_dtype, default_checkpoint, noise_images, median, report, BenchArgs};
+use crate::{apply_lens_dtype, default_checkpoint, median, noise_images, report, BenchArgs};
 
 const TOKENS: usize = 35;
 

@@ -176,7 +176,8 @@ pub fn run(a: &LoadArgs) -> anyhow::Result<()> {
             }
             anyhow::Ok(all)
         };
-        let all = tokio::time::timeout(Duration::from_secs(a.timeout_s), all).await.map_err(|_| anyhow::anyhow!("the load test exceeded {} s", a.timeout_s))??;
+        let all =
+            tokio::time::timeout(Duration::from_secs(a.timeout_s), all).await.map_err(|_| anyhow::anyhow!("the load test exceeded {} s", a.timeout_s))??;
         anyhow::Ok((all, started.elapsed()))
     })?;
     let (all, wall) = outcomes;

@@ -181,7 +181,12 @@ impl TorchLockstep {
     pub(crate) fn start(script: &str, dir: &Path, a: &BenchArgs) -> anyhow::Result<(Self, Vec<Value>)> {
         use std::io::BufRead;
         use std::process::Stdio;
-        let mut child = torch_command(script, dir, a)?.arg("--lockstep").stdin(Stdio::piped()).stdout(Stdio::piped()).spawn().context("running python3 (torch baseline)")?;
+        let mut child = torch_command(script, dir, a)?
+            .arg("--lockstep")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("running python3 (torch baseline)")?;
         let (stdin, stdout) = (child.stdin.take(), child.stdout.take().context("torch baseline: no stdout")?);
         let mut me = Self { child, stdin, lines: std::io::BufReader::new(stdout).lines() };
         let mut before = Vec::new();
@@ -311,9 +316,7 @@ pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: u
 /// A `/proc/self/status` memory line (`VmRSS`, `VmHWM`: the peak) in MB; 0 where unreadable.
 pub(crate) fn rss_mb(field: &str) -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let kb = status
-        .lines()
-        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':')?.trim().strip_suffix("kB")?.trim().parse::<f64>().ok());
+    let kb = status.lines().find_map(|l| l.strip_prefix(field)?.strip_prefix(':')?.trim().strip_suffix("kB")?.trim().parse::<f64>().ok());
     kb.unwrap_or(0.0) / 1024.0
 }
 

@@ -44,7 +44,14 @@ fn lens_bound(flops: u64, probe: f64, bandwidth: f64) -> f64 {
 /// measured layer, plus the reinjection) at the probe's GFLOP/s, or the LM head's bytes once
 /// per lens at the measured bandwidth, whichever is slower; and against PyTorch's
 /// every-position lens (the author's patch), when the reference ran.
-fn with_lens_bound(mut extra: serde_json::Value, overhead_s: f64, extra_flops: u64, probe: f64, bandwidth: f64, torch: &[serde_json::Value]) -> serde_json::Value {
+fn with_lens_bound(
+    mut extra: serde_json::Value,
+    overhead_s: f64,
+    extra_flops: u64,
+    probe: f64,
+    bandwidth: f64,
+    torch: &[serde_json::Value],
+) -> serde_json::Value {
     let bytes = lens_bytes(extra_flops);
     let bound = lens_bound(extra_flops, probe, bandwidth);
     let t = |c: &str| torch.iter().find(|r| r["config"] == c).and_then(|r| r["median_s"].as_f64());
@@ -86,7 +93,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let (rss_loaded, peak_loading) = (crate::rss_mb("VmRSS"), crate::rss_mb("VmHWM"));
     policy.predict(&[(obs.clone(), PredictOptions::default())])?;
     let cold = t0.elapsed().as_secs_f64();
-    let heads: Vec<_> = ["action_head", "proprio_projector"].iter().filter_map(|s| vla_models::checkpoint::find_oft_head(&dir, s).ok()).map(|h| h.path).collect();
+    let heads: Vec<_> =
+        ["action_head", "proprio_projector"].iter().filter_map(|s| vla_models::checkpoint::find_oft_head(&dir, s).ok()).map(|h| h.path).collect();
     let mut memory = crate::memory_fields(&dir, &heads, a.dtype.dtype(), rss_before)?;
     if let Some(m) = memory.as_object_mut() {
         m.insert("rss_after_load_mb".into(), json!(rss_loaded.round()));
@@ -98,7 +106,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let layers = policy.info().num_layers;
     // Interleaved rounds (probe, off, entropy, all, probe, ...), so that a drift of this VM's
     // speed moves every config's median and the probe alike, and overheads stay comparable.
-    let configs: Vec<_> = a.configs().into_iter().map(|(name, params)| (name, PredictOptions { trace: params.is_some(), uaor: params, ..PredictOptions::default() })).collect();
+    let configs: Vec<_> =
+        a.configs().into_iter().map(|(name, params)| (name, PredictOptions { trace: params.is_some(), uaor: params, ..PredictOptions::default() })).collect();
     let mut times = vec![Vec::new(); configs.len()];
     let mut in_forward = vec![Vec::new(); configs.len()];
     let (mut inj, mut flops, mut rates) = (vec![0; configs.len()], vec![0; configs.len()], Vec::new());
@@ -143,7 +152,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         let r: Vec<f64> = in_forward[c].iter().zip(&rates).map(|(u, &rate)| u / lens_bound(extra, rate, bandwidth)).collect();
         (median(r) * 1e4).round() / 1e4
     });
-    let rows: Vec<_> = configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c], median(in_forward[c].clone()))).collect();
+    let rows: Vec<_> =
+        configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c], median(in_forward[c].clone()))).collect();
     drop(policy);
     let torch = match torch_rounds {
         Some(t) => before.into_iter().chain(t.finish()?).collect(),

@@ -10,7 +10,7 @@ use vla_models::policies::pi0::{Pi0, Pi0Options};
 use vla_models::policies::{Observation, Policy, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::{default_checkpoint, noise_images, median, report, torch_baseline, BenchArgs};
+use crate::{default_checkpoint, median, noise_images, report, torch_baseline, BenchArgs};
 
 const STEPS: usize = 10;
 
@@ -60,12 +60,20 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         let base_s = *base.get_or_insert(med);
         let pt = torch.iter().find(|r| r["config"] == name);
         let ratio = |ours: f64, key: &str| pt.and_then(|r| r[key].as_f64()).map(|v| (ours / v * 1e3).round() / 1e3);
-        report(a, name, med, base_s, injected, &torch, json!({
-            "prefix_s": (p * 1e4).round() / 1e4, "step_s": (s * 1e5).round() / 1e5, "steps": STEPS, "load_s": (load_s * 100.0).round() / 100.0,
-            "torch_prefix_s": pt.map(|r| r["prefix_s"].clone()), "torch_step_s": pt.map(|r| r["step_s"].clone()),
-            "prefix_ratio_to_torch": ratio(p, "prefix_s"), "step_ratio_to_torch": ratio(s, "step_s"),
-            "layers": policy.info().num_layers,
-        }));
+        report(
+            a,
+            name,
+            med,
+            base_s,
+            injected,
+            &torch,
+            json!({
+                "prefix_s": (p * 1e4).round() / 1e4, "step_s": (s * 1e5).round() / 1e5, "steps": STEPS, "load_s": (load_s * 100.0).round() / 100.0,
+                "torch_prefix_s": pt.map(|r| r["prefix_s"].clone()), "torch_step_s": pt.map(|r| r["step_s"].clone()),
+                "prefix_ratio_to_torch": ratio(p, "prefix_s"), "step_ratio_to_torch": ratio(s, "step_s"),
+                "layers": policy.info().num_layers,
+            }),
+        );
     }
     Ok(())
 }

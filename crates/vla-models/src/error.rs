@@ -25,11 +25,7 @@ pub enum Error {
     #[error("missing tensor `{name}` (expected shape {expected:?})")]
     MissingTensor { name: String, expected: Vec<usize> },
     #[error("tensor `{name}`: expected shape {expected:?}, found {found:?}")]
-    ShapeMismatch {
-        name: String,
-        expected: Vec<usize>,
-        found: Vec<usize>,
-    },
+    ShapeMismatch { name: String, expected: Vec<usize>, found: Vec<usize> },
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
     #[error("tokenizer has no token `{token}`")]

@@ -16,10 +16,7 @@ pub struct RgbImage {
 impl RgbImage {
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
         if width == 0 || height == 0 || data.len() != width * height * 3 {
-            return Err(Error::InvalidInput {
-                field: "image".into(),
-                message: format!("{} bytes is not {width}x{height}x3", data.len()),
-            });
+            return Err(Error::InvalidInput { field: "image".into(), message: format!("{} bytes is not {width}x{height}x3", data.len()) });
         }
         Ok(Self { width, height, data })
     }
@@ -27,7 +24,11 @@ impl RgbImage {
 
 fn lanczos3(x: f64) -> f64 {
     let sinc = |x: f64| if x == 0.0 { 1.0 } else { (std::f64::consts::PI * x).sin() / (std::f64::consts::PI * x) };
-    if x.abs() < 3.0 { sinc(x) * sinc(x / 3.0) } else { 0.0 }
+    if x.abs() < 3.0 {
+        sinc(x) * sinc(x / 3.0)
+    } else {
+        0.0
+    }
 }
 
 /// Per output index: first input index and normalized weights (TF `ScaleAndTranslate`
@@ -134,7 +135,11 @@ impl PilFilter {
         match self {
             Self::Bilinear => {
                 let x = x.abs();
-                if x < 1.0 { 1.0 - x } else { 0.0 }
+                if x < 1.0 {
+                    1.0 - x
+                } else {
+                    0.0
+                }
             }
             Self::Bicubic => {
                 const A: f64 = -0.5;
@@ -174,7 +179,11 @@ fn pil_taps(input: usize, output: usize, filter: PilFilter) -> Vec<(usize, Vec<i
                 .iter()
                 .map(|v| {
                     let v = if sum != 0.0 { v / sum } else { *v };
-                    if v < 0.0 { (-0.5 + v * one) as i64 } else { (0.5 + v * one) as i64 }
+                    if v < 0.0 {
+                        (-0.5 + v * one) as i64
+                    } else {
+                        (0.5 + v * one) as i64
+                    }
                 })
                 .collect();
             (lo, fixed)

@@ -1,9 +1,9 @@
 //! Prismatic projectors: vision features and OpenVLA-OFT's proprio into the LLM's input
 //! embedding space. Exact (erf) GELU between linears, as `nn.GELU()` computes.
 
+use crate::nn::Linear;
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
-use crate::nn::Linear;
 
 use crate::nn::linear;
 
@@ -25,11 +25,7 @@ impl GeluMlp {
             let w = vb.pp(&name).get_unchecked("weight")?;
             let (out, inp) = w.dims2()?;
             if inp != width {
-                return Err(Error::ShapeMismatch {
-                    name: format!("{}.weight", vb.pp(&name).prefix()),
-                    expected: vec![out, width],
-                    found: vec![out, inp],
-                });
+                return Err(Error::ShapeMismatch { name: format!("{}.weight", vb.pp(&name).prefix()), expected: vec![out, width], found: vec![out, inp] });
             }
             layers.push(linear(inp, out, vb.pp(&name))?);
             width = out;

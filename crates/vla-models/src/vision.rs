@@ -7,10 +7,10 @@
 //! (`get_intermediate_layers(n={len(blocks) - 2})`), so later blocks, the final `norm` and
 //! SigLIP's `attn_pool` are never loaded.
 
-use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::VarBuilder;
 use crate::checkpoint::get_checked;
 use crate::nn::Linear;
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
@@ -95,16 +95,12 @@ impl ViTConfig {
 
     /// Overrides fields with timm keyword arguments, like `create_model(id, **kwargs)`.
     pub fn with_timm_args(&self, args: &serde_json::Value) -> Result<Self> {
-        let overrides = args.as_object().ok_or_else(|| {
-            Error::Config(format!("timm_model_args entry is not an object: {args}"))
-        })?;
-        let mut merged = serde_json::to_value(self)
-            .map_err(|e| Error::Config(format!("timm_model_args: {e}")))?;
+        let overrides = args.as_object().ok_or_else(|| Error::Config(format!("timm_model_args entry is not an object: {args}")))?;
+        let mut merged = serde_json::to_value(self).map_err(|e| Error::Config(format!("timm_model_args: {e}")))?;
         if let Some(base) = merged.as_object_mut() {
             base.extend(overrides.iter().map(|(k, v)| (k.clone(), v.clone())));
         }
-        let cfg: Self = serde_json::from_value(merged)
-            .map_err(|e| Error::Config(format!("timm_model_args: {e}")))?;
+        let cfg: Self = serde_json::from_value(merged).map_err(|e| Error::Config(format!("timm_model_args: {e}")))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -115,23 +111,13 @@ impl ViTConfig {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
         if self.patch_size == 0 || self.img_size % self.patch_size != 0 {
-            return bad(format!(
-                "img_size {} is not a multiple of patch_size {}",
-                self.img_size, self.patch_size
-            ));
+            return bad(format!("img_size {} is not a multiple of patch_size {}", self.img_size, self.patch_size));
         }
         if self.num_heads == 0 || self.embed_dim % self.num_heads != 0 {
-            return bad(format!(
-                "embed_dim {} is not divisible by num_heads {}",
-                self.embed_dim, self.num_heads
-            ));
+            return bad(format!("embed_dim {} is not divisible by num_heads {}", self.embed_dim, self.num_heads));
         }
         if self.depth == 0 || self.mlp_hidden() == 0 {
-            return bad(format!(
-                "depth {} / MLP width {} must be positive",
-                self.depth,
-                self.mlp_hidden()
-            ));
+            return bad(format!("depth {} / MLP width {} must be positive", self.depth, self.mlp_hidden()));
         }
         Ok(())
     }
@@ -161,9 +147,7 @@ impl ViTConfig {
 
     /// Prismatic's read-out block, `len(blocks) - 2`.
     pub fn penultimate_block(&self) -> Result<usize> {
-        self.depth.checked_sub(2).ok_or_else(|| {
-            Error::Config(format!("depth {} has no second-to-last block", self.depth))
-        })
+        self.depth.checked_sub(2).ok_or_else(|| Error::Config(format!("depth {} has no second-to-last block", self.depth)))
     }
 }
 
@@ -187,11 +171,7 @@ impl PrismaticVisionConfig {
         let n = if self.use_fused_vision_backbone { 2 } else { 1 };
         let ids = &self.timm_model_ids;
         if ids.len() != n {
-            return Err(Error::Config(format!(
-                "use_fused_vision_backbone={} needs {n} timm_model_ids, found {}",
-                self.use_fused_vision_backbone,
-                ids.len()
-            )));
+            return Err(Error::Config(format!("use_fused_vision_backbone={} needs {n} timm_model_ids, found {}", self.use_fused_vision_backbone, ids.len())));
         }
         let args = self.timm_model_args.as_deref().unwrap_or(&[]);
         parallel_len("image_sizes", self.image_sizes.len(), n)?;
@@ -216,9 +196,7 @@ fn parallel_len(field: &str, len: usize, n: usize) -> Result<()> {
     if len == 0 || len == n {
         return Ok(());
     }
-    Err(Error::Config(format!(
-        "{field} has {len} entries, timm_model_ids needs {n}"
-    )))
+    Err(Error::Config(format!("{field} has {len} entries, timm_model_ids needs {n}")))
 }
 
 fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
@@ -268,17 +246,10 @@ impl Attention {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let (b, n, d) = xs.dims3()?;
         // timm: qkv.reshape(B, N, 3, heads, head_dim).permute(2, 0, 3, 1, 4)
-        let qkv = self
-            .qkv
-            .forward(xs)?
-            .reshape((b, n, 3, self.num_heads, self.head_dim))?;
+        let qkv = self.qkv.forward(xs)?.reshape((b, n, 3, self.num_heads, self.head_dim))?;
         let qkv = qkv.permute((2, 0, 3, 1, 4))?.to_dtype(DType::F32)?;
         // The attention core runs in f32: it is ~2% of the FLOPs and keeps bf16 softmax exact-ish.
-        let (q, k, v) = (
-            qkv.get(0)?.contiguous()?,
-            qkv.get(1)?.contiguous()?,
-            qkv.get(2)?.contiguous()?,
-        );
+        let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
         let scale = (self.head_dim as f64).powf(-0.5);
         let out = crate::nn::attention(&q, &k, &v, scale, None, false)?.transpose(1, 2)?.reshape((b, n, d))?;
         Ok(self.proj.forward(&out.to_dtype(xs.dtype())?)?)
@@ -287,11 +258,7 @@ impl Attention {
 
 /// Prismatic renames timm's LayerScale `gamma` to `scale_factor`; CogACT keeps `gamma`.
 fn layer_scale(vb: VarBuilder, dim: usize) -> Result<Tensor> {
-    let name = if vb.contains_tensor("scale_factor") || !vb.contains_tensor("gamma") {
-        "scale_factor"
-    } else {
-        "gamma"
-    };
+    let name = if vb.contains_tensor("scale_factor") || !vb.contains_tensor("gamma") { "scale_factor" } else { "gamma" };
     get_checked(&vb, &[dim], name)
 }
 
@@ -316,11 +283,7 @@ struct Block {
 impl Block {
     fn new(cfg: &ViTConfig, vb: VarBuilder) -> Result<Self> {
         let (d, h) = (cfg.embed_dim, cfg.mlp_hidden());
-        let ls = |name: &str| -> Result<Option<Tensor>> {
-            cfg.init_values
-                .map(|_| layer_scale(vb.pp(name), d))
-                .transpose()
-        };
+        let ls = |name: &str| -> Result<Option<Tensor>> { cfg.init_values.map(|_| layer_scale(vb.pp(name), d)).transpose() };
         Ok(Self {
             norm1: LayerNorm::new(vb.pp("norm1"), d)?,
             attn: Attention::new(cfg, vb.pp("attn"))?,
@@ -363,35 +326,20 @@ impl VisionTransformer {
     pub fn with_blocks(cfg: &ViTConfig, vb: VarBuilder, num_blocks: usize) -> Result<Self> {
         cfg.validate()?;
         if num_blocks == 0 || num_blocks > cfg.depth {
-            return Err(Error::Config(format!(
-                "num_blocks {num_blocks} is outside 1..={}",
-                cfg.depth
-            )));
+            return Err(Error::Config(format!("num_blocks {num_blocks} is outside 1..={}", cfg.depth)));
         }
         let d = cfg.embed_dim;
         let p = cfg.patch_size;
         let conv = vb.pp("patch_embed.proj");
         let weight = get_checked(&conv, &[d, 3, p, p], "weight")?.reshape((d, 3 * p * p))?;
         let bias = get_checked(&conv, &[d], "bias")?;
-        let pos_len = cfg.num_patches()
-            + if cfg.no_embed_class {
-                0
-            } else {
-                cfg.num_prefix_tokens()
-            };
-        let blocks = (0..num_blocks)
-            .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
-            .collect::<Result<Vec<_>>>()?;
+        let pos_len = cfg.num_patches() + if cfg.no_embed_class { 0 } else { cfg.num_prefix_tokens() };
+        let blocks = (0..num_blocks).map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")))).collect::<Result<Vec<_>>>()?;
         Ok(Self {
             cfg: cfg.clone(),
             patch_embed: Linear::packed(weight, Some(bias))?,
-            cls_token: cfg
-                .class_token
-                .then(|| get_checked(&vb, &[1, 1, d], "cls_token"))
-                .transpose()?,
-            reg_token: (cfg.reg_tokens > 0)
-                .then(|| get_checked(&vb, &[1, cfg.reg_tokens, d], "reg_token"))
-                .transpose()?,
+            cls_token: cfg.class_token.then(|| get_checked(&vb, &[1, 1, d], "cls_token")).transpose()?,
+            reg_token: (cfg.reg_tokens > 0).then(|| get_checked(&vb, &[1, cfg.reg_tokens, d], "reg_token")).transpose()?,
             pos_embed: get_checked(&vb, &[1, pos_len, d], "pos_embed")?,
             blocks,
         })
@@ -408,12 +356,7 @@ impl VisionTransformer {
     /// Output of block `block_index` (blocks `0..=block_index` run), prefix tokens removed:
     /// `[B, 3, img, img]` → `[B, num_patches, embed_dim]` in the weights' dtype.
     pub fn forward_features_of_block(&self, pixels: &Tensor, block_index: usize) -> Result<Tensor> {
-        let blocks = self.blocks.get(..=block_index).ok_or_else(|| {
-            Error::Config(format!(
-                "block {block_index} requested, {} loaded",
-                self.blocks.len()
-            ))
-        })?;
+        let blocks = self.blocks.get(..=block_index).ok_or_else(|| Error::Config(format!("block {block_index} requested, {} loaded", self.blocks.len())))?;
         let mut xs = self.embed(pixels)?;
         for block in blocks {
             xs = block.forward(&xs)?;
@@ -454,19 +397,14 @@ impl VisionTransformer {
             return Err(invalid_pixels(pixels, size));
         }
         let (g, p) = (self.cfg.grid_size(), self.cfg.patch_size);
-        let xs = pixels
-            .to_dtype(self.pos_embed.dtype())?
-            .reshape(&[b, 3, g, p, g, p][..])?;
+        let xs = pixels.to_dtype(self.pos_embed.dtype())?.reshape(&[b, 3, g, p, g, p][..])?;
         let xs = xs.permute((0, 2, 4, 1, 3, 5))?.contiguous()?;
         Ok(xs.reshape((b, g * g, 3 * p * p))?)
     }
 }
 
 fn invalid_pixels(pixels: &Tensor, size: usize) -> Error {
-    Error::InvalidInput {
-        field: "pixels".to_string(),
-        message: format!("expected [B, 3, {size}, {size}], found {:?}", pixels.dims()),
-    }
+    Error::InvalidInput { field: "pixels".to_string(), message: format!("expected [B, 3, {size}, {size}], found {:?}", pixels.dims()) }
 }
 
 /// Prismatic's vision backbone: DINOv2 (`featurizer`) and, when fused, SigLIP (`fused_featurizer`);
@@ -491,10 +429,7 @@ impl FusedBackbone {
 
     /// From already-built ViTs, for layouts with other prefixes (CogACT: `dino_featurizer`,
     /// `siglip_featurizer`). Both must see the same image size and patch grid.
-    pub fn from_parts(
-        featurizer: VisionTransformer,
-        fused: Option<VisionTransformer>,
-    ) -> Result<Self> {
+    pub fn from_parts(featurizer: VisionTransformer, fused: Option<VisionTransformer>) -> Result<Self> {
         if let Some(f) = &fused {
             let (a, b) = (featurizer.config(), f.config());
             if (a.img_size, a.num_patches()) != (b.img_size, b.num_patches()) {
@@ -507,10 +442,7 @@ impl FusedBackbone {
                 )));
             }
         }
-        Ok(Self {
-            featurizer,
-            fused_featurizer: fused,
-        })
+        Ok(Self { featurizer, fused_featurizer: fused })
     }
 
     /// 6 when fused (`[DINOv2 RGB, SigLIP RGB]`), else 3.
@@ -532,10 +464,7 @@ impl FusedBackbone {
 
     /// Feature width: DINOv2 + SigLIP (2176 for the official pair).
     pub fn embed_dim(&self) -> usize {
-        let fused = self
-            .fused_featurizer
-            .as_ref()
-            .map_or(0, |f| f.config().embed_dim);
+        let fused = self.fused_featurizer.as_ref().map_or(0, |f| f.config().embed_dim);
         self.featurizer.config().embed_dim + fused
     }
 
@@ -558,9 +487,7 @@ impl FusedBackbone {
         let n = c / per;
         // Channel index i·per + j → image i, channel j: a plain reshape.
         let images = pixels.reshape((b * n, per, h, w))?;
-        let mut feats = vec![self
-            .featurizer
-            .forward_penultimate(&images.narrow(1, 0, 3)?)?];
+        let mut feats = vec![self.featurizer.forward_penultimate(&images.narrow(1, 0, 3)?)?];
         if let Some(fused) = &self.fused_featurizer {
             feats.push(fused.forward_penultimate(&images.narrow(1, 3, 3)?)?);
         }
@@ -570,13 +497,7 @@ impl FusedBackbone {
 
     fn invalid(&self, pixels: &Tensor) -> Error {
         let (per, s) = (self.channels_per_image(), self.image_size());
-        Error::InvalidInput {
-            field: "pixels".to_string(),
-            message: format!(
-                "expected [B, {per}·n_images, {s}, {s}], found {:?}",
-                pixels.dims()
-            ),
-        }
+        Error::InvalidInput { field: "pixels".to_string(), message: format!("expected [B, {per}·n_images, {s}, {s}], found {:?}", pixels.dims()) }
     }
 }
 
@@ -591,56 +512,32 @@ impl PixelNorm {
     /// OpenVLA / OpenVLA-OFT's DINOv2 values: ImageNet mean/std rounded through bf16
     /// (written as the exact decimals of those bf16 numbers, hence the allow).
     #[allow(clippy::excessive_precision)]
-    pub const DINOV2_BF16_IMAGENET: Self = Self {
-        mean: [0.484375, 0.455078125, 0.40625],
-        std: [0.228515625, 0.2236328125, 0.224609375],
-    };
+    pub const DINOV2_BF16_IMAGENET: Self = Self { mean: [0.484375, 0.455078125, 0.40625], std: [0.228515625, 0.2236328125, 0.224609375] };
     /// SigLIP: mean = std = 0.5.
-    pub const SIGLIP: Self = Self {
-        mean: [0.5; 3],
-        std: [0.5; 3],
-    };
+    pub const SIGLIP: Self = Self { mean: [0.5; 3], std: [0.5; 3] };
     /// Prismatic's fused order per image: DINOv2 then SigLIP.
     pub const PRISMATIC_FUSED: [Self; 2] = [Self::DINOV2_BF16_IMAGENET, Self::SIGLIP];
 }
 
 /// uint8 HWC RGB images (already `height`×`width`) → `[1, 3·norms.len()·n, height, width]`:
 /// per image one normalized RGB copy per entry of `norms`, images in the given order.
-pub fn pixels_from_rgb8(
-    images: &[&[u8]],
-    (height, width): (usize, usize),
-    norms: &[PixelNorm],
-    device: &Device,
-    dtype: DType,
-) -> Result<Tensor> {
+pub fn pixels_from_rgb8(images: &[&[u8]], (height, width): (usize, usize), norms: &[PixelNorm], device: &Device, dtype: DType) -> Result<Tensor> {
     let plane = height * width;
     if images.is_empty() || norms.is_empty() {
-        return Err(Error::InvalidInput {
-            field: "images".to_string(),
-            message: "need at least one image and one normalization".to_string(),
-        });
+        return Err(Error::InvalidInput { field: "images".to_string(), message: "need at least one image and one normalization".to_string() });
     }
     let mut data = Vec::with_capacity(images.len() * norms.len() * 3 * plane);
     for (i, img) in images.iter().enumerate() {
         if img.len() != plane * 3 {
             return Err(Error::InvalidInput {
                 field: format!("images[{i}]"),
-                message: format!(
-                    "expected {height}×{width}×3 = {} bytes, found {}",
-                    plane * 3,
-                    img.len()
-                ),
+                message: format!("expected {height}×{width}×3 = {} bytes, found {}", plane * 3, img.len()),
             });
         }
         for norm in norms {
             for c in 0..3 {
                 let (m, s) = (norm.mean[c], norm.std[c]);
-                data.extend(
-                    img.iter()
-                        .skip(c)
-                        .step_by(3)
-                        .map(|&v| (v as f32 / 255.0 - m) / s),
-                );
+                data.extend(img.iter().skip(c).step_by(3).map(|&v| (v as f32 / 255.0 - m) / s));
             }
         }
     }

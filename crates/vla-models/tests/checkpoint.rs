@@ -12,23 +12,14 @@ use vla_models::checkpoint::{self, DatasetStatistics, HubOptions, TorchArchive, 
 use vla_models::Error;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/checkpoint")
-        .join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/checkpoint").join(name)
 }
 
 /// A fresh, unique directory under the system temp dir.
 fn tmpdir(tag: &str) -> PathBuf {
     static N: AtomicUsize = AtomicUsize::new(0);
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    let dir = std::env::temp_dir().join(format!(
-        "vla-ckpt-{tag}-{}-{}-{nanos}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    ));
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let dir = std::env::temp_dir().join(format!("vla-ckpt-{tag}-{}-{}-{nanos}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
     std::fs::create_dir_all(&dir).expect("create temp dir");
     dir
 }
@@ -44,23 +35,14 @@ fn assert_same(name: &str, got: &Tensor, want: &Tensor) -> Result<()> {
 }
 
 fn expected(stem: &str) -> Result<HashMap<String, Tensor>> {
-    Ok(candle_core::safetensors::load(
-        fixture(&format!("{stem}.expected.safetensors")),
-        &Device::Cpu,
-    )?)
+    Ok(candle_core::safetensors::load(fixture(&format!("{stem}.expected.safetensors")), &Device::Cpu)?)
 }
 
 fn sample_tensors() -> Result<HashMap<String, Tensor>> {
     let dev = Device::Cpu;
     let mut m = HashMap::new();
-    m.insert(
-        "model.embed.weight".to_string(),
-        Tensor::arange(0f32, 6., &dev)?.reshape((2, 3))?,
-    );
-    m.insert(
-        "model.norm.weight".to_string(),
-        Tensor::new(&[1.5f32, -2., 0.25, 4.], &dev)?.to_dtype(DType::BF16)?,
-    );
+    m.insert("model.embed.weight".to_string(), Tensor::arange(0f32, 6., &dev)?.reshape((2, 3))?);
+    m.insert("model.norm.weight".to_string(), Tensor::new(&[1.5f32, -2., 0.25, 4.], &dev)?.to_dtype(DType::BF16)?);
     m.insert("head.bias".to_string(), Tensor::new(&[7f32, 8.], &dev)?);
     Ok(m)
 }
@@ -82,22 +64,13 @@ fn single_safetensors_load_and_var_builder() -> Result<()> {
 
     let w = Weights::open(&dir)?;
     assert_eq!(w.files(), &[dir.join("model.safetensors")]);
-    assert_eq!(
-        w.keys().collect::<Vec<_>>(),
-        ["head.bias", "model.embed.weight", "model.norm.weight"]
-    );
+    assert_eq!(w.keys().collect::<Vec<_>>(), ["head.bias", "model.embed.weight", "model.norm.weight"]);
     assert!(w.has_prefix("model."));
     assert!(w.has_prefix("model.norm"));
     assert!(!w.has_prefix("model.paligemma_with_expert."));
     assert!(!w.has_prefix("zzz"));
-    assert_eq!(
-        w.keys_with_prefix("model.").collect::<Vec<_>>(),
-        ["model.embed.weight", "model.norm.weight"]
-    );
-    assert_eq!(
-        w.first_present(&["lm_head.weight", "head.bias"]),
-        Some("head.bias")
-    );
+    assert_eq!(w.keys_with_prefix("model.").collect::<Vec<_>>(), ["model.embed.weight", "model.norm.weight"]);
+    assert_eq!(w.first_present(&["lm_head.weight", "head.bias"]), Some("head.bias"));
     assert_eq!(w.shape("model.embed.weight"), Some(&[2usize, 3][..]));
     assert_eq!(w.stored_dtype("model.norm.weight"), Some("BF16"));
 
@@ -110,10 +83,7 @@ fn single_safetensors_load_and_var_builder() -> Result<()> {
         let vb = w.var_builder(dtype, &Device::Cpu)?;
         let t = checkpoint::get_checked(&vb.pp("model").pp("embed"), (2, 3), "weight")?;
         assert_eq!(t.dtype(), dtype);
-        assert_eq!(
-            t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?,
-            [0., 1., 2., 3., 4., 5.]
-        );
+        assert_eq!(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?, [0., 1., 2., 3., 4., 5.]);
     }
     let stored = w.load_all_stored(&Device::Cpu)?;
     for (k, v) in &tensors {
@@ -124,20 +94,9 @@ fn single_safetensors_load_and_var_builder() -> Result<()> {
 
 fn write_sharded(dir: &Path) -> Result<HashMap<String, Tensor>> {
     let all = sample_tensors()?;
-    let shard1: HashMap<_, _> = all
-        .iter()
-        .filter(|(k, _)| k.starts_with("model.embed"))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let shard2: HashMap<_, _> = all
-        .iter()
-        .filter(|(k, _)| !k.starts_with("model.embed"))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let (n1, n2) = (
-        "model-00001-of-00002.safetensors",
-        "model-00002-of-00002.safetensors",
-    );
+    let shard1: HashMap<_, _> = all.iter().filter(|(k, _)| k.starts_with("model.embed")).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let shard2: HashMap<_, _> = all.iter().filter(|(k, _)| !k.starts_with("model.embed")).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let (n1, n2) = ("model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors");
     candle_core::safetensors::save(&shard1, dir.join(n1))?;
     candle_core::safetensors::save(&shard2, dir.join(n2))?;
     let mut map = serde_json::Map::new();
@@ -159,14 +118,8 @@ fn sharded_safetensors_load() -> Result<()> {
     let w = Weights::open(&dir)?;
     assert_eq!(w.files().len(), 2);
     assert_eq!(w.len(), 3);
-    assert_eq!(
-        w.file_of("model.embed.weight"),
-        Some(dir.join("model-00001-of-00002.safetensors").as_path())
-    );
-    assert_eq!(
-        w.file_of("head.bias"),
-        Some(dir.join("model-00002-of-00002.safetensors").as_path())
-    );
+    assert_eq!(w.file_of("model.embed.weight"), Some(dir.join("model-00001-of-00002.safetensors").as_path()));
+    assert_eq!(w.file_of("head.bias"), Some(dir.join("model-00002-of-00002.safetensors").as_path()));
     let vb = w.var_builder(DType::F32, &Device::Cpu)?;
     for (k, v) in &all {
         let got = checkpoint::get_checked(&vb, v.shape().clone(), k)?;
@@ -191,8 +144,7 @@ fn index_entry_not_in_its_shard_is_reported() -> Result<()> {
     let dir = tmpdir("bad-index");
     write_sharded(&dir)?;
     let index_path = dir.join("model.safetensors.index.json");
-    let mut index: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&index_path)?)?;
+    let mut index: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&index_path)?)?;
     index["weight_map"]["head.bias"] = "model-00001-of-00002.safetensors".into();
     std::fs::write(&index_path, index.to_string())?;
     let (path, message) = checkpoint_err(Weights::open(&dir).unwrap_err());
@@ -255,47 +207,25 @@ fn missing_tensor_and_wrong_shape_messages() -> Result<()> {
     candle_core::safetensors::save(&sample_tensors()?, dir.join("model.safetensors"))?;
     let w = Weights::open(&dir)?;
 
-    let err = w
-        .get("model.nope.weight", &[4, 2], DType::F32, &Device::Cpu)
-        .unwrap_err();
-    assert!(
-        matches!(&err, Error::MissingTensor { name, expected } if name == "model.nope.weight" && expected == &[4, 2]),
-        "{err:?}"
-    );
-    assert_eq!(
-        err.to_string(),
-        "missing tensor `model.nope.weight` (expected shape [4, 2])"
-    );
+    let err = w.get("model.nope.weight", &[4, 2], DType::F32, &Device::Cpu).unwrap_err();
+    assert!(matches!(&err, Error::MissingTensor { name, expected } if name == "model.nope.weight" && expected == &[4, 2]), "{err:?}");
+    assert_eq!(err.to_string(), "missing tensor `model.nope.weight` (expected shape [4, 2])");
 
-    let err = w
-        .get("model.embed.weight", &[3, 2], DType::F32, &Device::Cpu)
-        .unwrap_err();
+    let err = w.get("model.embed.weight", &[3, 2], DType::F32, &Device::Cpu).unwrap_err();
     assert!(matches!(&err, Error::ShapeMismatch { .. }), "{err:?}");
-    assert_eq!(
-        err.to_string(),
-        "tensor `model.embed.weight`: expected shape [3, 2], found [2, 3]"
-    );
+    assert_eq!(err.to_string(), "tensor `model.embed.weight`: expected shape [3, 2], found [2, 3]");
 
     // The same through a VarBuilder, with the prefix in the name.
     let vb = w.var_builder(DType::BF16, &Device::Cpu)?.pp("model");
     let err = checkpoint::get_checked(&vb.pp("nope"), (4, 2), "weight").unwrap_err();
-    assert_eq!(
-        err.to_string(),
-        "missing tensor `model.nope.weight` (expected shape [4, 2])"
-    );
+    assert_eq!(err.to_string(), "missing tensor `model.nope.weight` (expected shape [4, 2])");
     let err = checkpoint::get_checked(&vb.pp("embed"), 6, "weight").unwrap_err();
-    assert_eq!(
-        err.to_string(),
-        "tensor `model.embed.weight`: expected shape [6], found [2, 3]"
-    );
+    assert_eq!(err.to_string(), "tensor `model.embed.weight`: expected shape [6], found [2, 3]");
 
     // candle's own VarBuilder::get names tensor, expected and found on a shape mismatch.
     let candle_msg = vb.get((3, 2), "embed.weight").unwrap_err().to_string();
     assert!(candle_msg.contains("model.embed.weight"), "{candle_msg}");
-    assert!(
-        candle_msg.contains("[3, 2]") && candle_msg.contains("[2, 3]"),
-        "{candle_msg}"
-    );
+    assert!(candle_msg.contains("[3, 2]") && candle_msg.contains("[2, 3]"), "{candle_msg}");
     Ok(())
 }
 
@@ -309,22 +239,15 @@ fn pt_flat_f32_and_bf16_match_safetensors_truth() -> Result<()> {
         assert_eq!(got.len(), want.len(), "{stem}: tensor count");
         assert_eq!(got.len(), 10, "{stem}");
         for (k, w) in &want {
-            let stripped = k
-                .strip_prefix("module.")
-                .expect("fixture keys carry module.");
-            let g = got
-                .get(stripped)
-                .unwrap_or_else(|| panic!("{stem}: `{stripped}` missing; got {:?}", got.keys()));
+            let stripped = k.strip_prefix("module.").expect("fixture keys carry module.");
+            let g = got.get(stripped).unwrap_or_else(|| panic!("{stem}: `{stripped}` missing; got {:?}", got.keys()));
             assert_eq!(g.dtype(), dtype, "{stem} {k}");
             assert_same(k, g, w)?;
         }
         assert!(got.contains_key("model.mlp_resnet_blocks.0.ffn.1.weight"));
 
         // Cross-check with candle's own reader, which handles flat state dicts.
-        let candle: HashMap<String, Tensor> =
-            candle_core::pickle::read_all(fixture(&format!("{stem}.pt")))?
-                .into_iter()
-                .collect();
+        let candle: HashMap<String, Tensor> = candle_core::pickle::read_all(fixture(&format!("{stem}.pt")))?.into_iter().collect();
         assert_eq!(candle.len(), want.len());
         for (k, w) in &want {
             assert_same(k, &candle[k], w)?;
@@ -337,19 +260,7 @@ fn pt_flat_f32_and_bf16_match_safetensors_truth() -> Result<()> {
 fn pt_views_offsets_strides_and_dtypes() -> Result<()> {
     let archive = TorchArchive::open(fixture("views.pt"))?;
     let want = expected("views")?;
-    assert_eq!(
-        archive.keys().collect::<Vec<_>>(),
-        [
-            "base",
-            "column",
-            "half",
-            "long",
-            "offset",
-            "scalar",
-            "tied",
-            "transposed"
-        ]
-    );
+    assert_eq!(archive.keys().collect::<Vec<_>>(), ["base", "column", "half", "long", "offset", "scalar", "tied", "transposed"]);
     assert!(archive.skipped().is_empty(), "{:?}", archive.skipped());
     let infos = archive.tensor_infos();
     assert_eq!(infos["offset"].storage_offset, 6);
@@ -362,10 +273,7 @@ fn pt_views_offsets_strides_and_dtypes() -> Result<()> {
     assert_eq!(archive.get("long", &Device::Cpu)?.dtype(), DType::I64);
     assert_eq!(archive.get("scalar", &Device::Cpu)?.dims(), &[] as &[usize]);
     let err = archive.get("step", &Device::Cpu).unwrap_err();
-    assert!(
-        matches!(err, Error::MissingTensor { ref name, .. } if name == "step"),
-        "{err:?}"
-    );
+    assert!(matches!(err, Error::MissingTensor { ref name, .. } if name == "step"), "{err:?}");
     Ok(())
 }
 
@@ -392,16 +300,9 @@ fn pt_nested_cogact_layout() -> Result<()> {
     ] {
         assert_same(key, &model[key], &want[&format!("model.{key}")])?;
     }
-    assert_eq!(
-        model["vision_backbone.siglip_featurizer.pos_embed"].dtype(),
-        DType::BF16
-    );
+    assert_eq!(model["vision_backbone.siglip_featurizer.pos_embed"].dtype(), DType::BF16);
     // Tied lm_head / embed_tokens come back equal.
-    assert_same(
-        "tied",
-        &model["llm_backbone.llm.lm_head.weight"],
-        &model["llm_backbone.llm.model.embed_tokens.weight"],
-    )?;
+    assert_same("tied", &model["llm_backbone.llm.lm_head.weight"], &model["llm_backbone.llm.model.embed_tokens.weight"])?;
 
     // Load only the needed components lazily.
     let archive = TorchArchive::open(fixture("nested.pt"))?;
@@ -409,9 +310,7 @@ fn pt_nested_cogact_layout() -> Result<()> {
     assert_eq!(needed.len(), want.len() - 1);
 
     // Unknown root lists what exists.
-    let (path, message) = checkpoint_err(
-        checkpoint::read_nested_state_dict(fixture("nested.pt"), Some("state_dict")).unwrap_err(),
-    );
+    let (path, message) = checkpoint_err(checkpoint::read_nested_state_dict(fixture("nested.pt"), Some("state_dict")).unwrap_err());
     assert_eq!(path, fixture("nested.pt"));
     assert!(message.contains("\"model\""), "{message}");
     Ok(())
@@ -435,10 +334,7 @@ fn pt_truncated_or_not_a_zip_names_the_file() -> Result<()> {
     let cut = dir.join("action_head--1_checkpoint.pt");
     std::fs::write(&cut, &bytes[..bytes.len() / 2])?;
     let err = checkpoint::load_state_dict(&cut).unwrap_err();
-    assert!(
-        err.to_string().contains("action_head--1_checkpoint.pt"),
-        "{err}"
-    );
+    assert!(err.to_string().contains("action_head--1_checkpoint.pt"), "{err}");
     let (path, _) = checkpoint_err(err);
     assert_eq!(path, cut);
 
@@ -453,18 +349,9 @@ fn pt_truncated_or_not_a_zip_names_the_file() -> Result<()> {
 #[test]
 fn oft_heads_by_glob_pt_or_safetensors() -> Result<()> {
     let dir = tmpdir("oft");
-    std::fs::copy(
-        fixture("flat_f32.pt"),
-        dir.join("action_head--50000_checkpoint.pt"),
-    )?;
-    std::fs::copy(
-        fixture("flat_bf16.pt"),
-        dir.join("action_head--150000_checkpoint.pt"),
-    )?;
-    std::fs::copy(
-        fixture("flat_f32.expected.safetensors"),
-        dir.join("proprio_projector--150000_checkpoint.safetensors"),
-    )?;
+    std::fs::copy(fixture("flat_f32.pt"), dir.join("action_head--50000_checkpoint.pt"))?;
+    std::fs::copy(fixture("flat_bf16.pt"), dir.join("action_head--150000_checkpoint.pt"))?;
+    std::fs::copy(fixture("flat_f32.expected.safetensors"), dir.join("proprio_projector--150000_checkpoint.safetensors"))?;
     std::fs::write(dir.join("action_head--latest_checkpoint.pt"), "ignored")?;
     std::fs::write(dir.join("vision_backbone--150000_checkpoint.pt"), "ignored")?;
 
@@ -476,10 +363,7 @@ fn oft_heads_by_glob_pt_or_safetensors() -> Result<()> {
 
     // The same tensors as .safetensors (keys with `module.`), stripped the same way.
     let proprio = checkpoint::find_oft_head(&dir, "proprio_projector")?;
-    assert_eq!(
-        proprio.path,
-        dir.join("proprio_projector--150000_checkpoint.safetensors")
-    );
+    assert_eq!(proprio.path, dir.join("proprio_projector--150000_checkpoint.safetensors"));
     let from_st = checkpoint::load_state_dict(&proprio.path)?;
     let from_pt = checkpoint::load_state_dict(fixture("flat_f32.pt"))?;
     assert_eq!(from_st.len(), from_pt.len());
@@ -487,13 +371,9 @@ fn oft_heads_by_glob_pt_or_safetensors() -> Result<()> {
         assert_same(k, &from_st[k], v)?;
     }
 
-    let (path, message) =
-        checkpoint_err(checkpoint::find_oft_head(&dir, "noisy_action_projector").unwrap_err());
+    let (path, message) = checkpoint_err(checkpoint::find_oft_head(&dir, "noisy_action_projector").unwrap_err());
     assert_eq!(path, dir);
-    assert!(
-        message.contains("noisy_action_projector--<step>_checkpoint.pt"),
-        "{message}"
-    );
+    assert!(message.contains("noisy_action_projector--<step>_checkpoint.pt"), "{message}");
     Ok(())
 }
 
@@ -505,16 +385,10 @@ fn single_pt_in_checkpoints_dir() -> Result<()> {
     assert!(message.contains("no `*.pt`"), "{message}");
     std::fs::copy(fixture("nested.pt"), dir.join("CogACT-Base.pt"))?;
     std::fs::write(dir.join("README.md"), "x")?;
-    assert_eq!(
-        checkpoint::find_single_file(&dir, "pt")?,
-        dir.join("CogACT-Base.pt")
-    );
+    assert_eq!(checkpoint::find_single_file(&dir, "pt")?, dir.join("CogACT-Base.pt"));
     std::fs::copy(fixture("nested.pt"), dir.join("other.pt"))?;
     let (_, message) = checkpoint_err(checkpoint::find_single_file(&dir, "pt").unwrap_err());
-    assert!(
-        message.contains("CogACT-Base.pt") && message.contains("other.pt"),
-        "{message}"
-    );
+    assert!(message.contains("CogACT-Base.pt") && message.contains("other.pt"), "{message}");
     Ok(())
 }
 
@@ -539,10 +413,7 @@ fn dataset_statistics_selection_and_errors() -> Result<()> {
     let dir = tmpdir("stats");
     std::fs::write(dir.join("dataset_statistics.json"), OFT_STATS)?;
     let stats = DatasetStatistics::load(&dir)?;
-    assert_eq!(
-        stats.keys().collect::<Vec<_>>(),
-        ["libero_goal_no_noops", "libero_spatial_no_noops"]
-    );
+    assert_eq!(stats.keys().collect::<Vec<_>>(), ["libero_goal_no_noops", "libero_spatial_no_noops"]);
 
     let s = stats.select(Some("libero_spatial_no_noops"))?;
     assert_eq!(s.key, "libero_spatial_no_noops");
@@ -552,17 +423,11 @@ fn dataset_statistics_selection_and_errors() -> Result<()> {
     assert_eq!(s.action.dim(), 2);
     assert_eq!(s.proprio()?.max()?, [1.0, 2.0, 3.0]);
     assert_eq!(s.proprio()?.dim(), 3);
-    assert_eq!(
-        (s.num_transitions, s.num_trajectories),
-        (Some(52970), Some(432))
-    );
+    assert_eq!((s.num_transitions, s.num_trajectories), (Some(52970), Some(432)));
 
     let g = stats.select(Some("libero_goal_no_noops"))?;
     assert_eq!(g.action.mask_or_all(), [true, true]);
-    assert_eq!(
-        (g.num_transitions, g.num_trajectories),
-        (Some(100), Some(7))
-    );
+    assert_eq!((g.num_transitions, g.num_trajectories), (Some(100), Some(7)));
     let err = g.action.mean().unwrap_err().to_string();
     assert!(err.contains("libero_goal_no_noops.action.mean"), "{err}");
     assert!(err.contains("dataset_statistics.json"), "{err}");
@@ -572,29 +437,18 @@ fn dataset_statistics_selection_and_errors() -> Result<()> {
         let err = stats.select(bad).unwrap_err();
         assert!(matches!(err, Error::Config(_)), "{err:?}");
         let msg = err.to_string();
-        assert!(
-            msg.contains("libero_goal_no_noops") && msg.contains("libero_spatial_no_noops"),
-            "{msg}"
-        );
+        assert!(msg.contains("libero_goal_no_noops") && msg.contains("libero_spatial_no_noops"), "{msg}");
         if let Some(k) = bad {
             assert!(msg.contains(k), "{msg}");
         }
     }
 
     // One key: None picks it.
-    let one = DatasetStatistics::from_json(
-        "one.json",
-        r#"{"fractal20220817_data": {"action": {"q01": [0], "q99": [1], "mask": [true]}}}"#,
-    )?;
+    let one = DatasetStatistics::from_json("one.json", r#"{"fractal20220817_data": {"action": {"q01": [0], "q99": [1], "mask": [true]}}}"#)?;
     assert_eq!(one.select(None)?.key, "fractal20220817_data");
 
     // Length mismatch names the field.
-    let err = DatasetStatistics::from_json(
-        "bad.json",
-        r#"{"k": {"action": {"q01": [0, 1], "q99": [1]}}}"#,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = DatasetStatistics::from_json("bad.json", r#"{"k": {"action": {"q01": [0, 1], "q99": [1]}}}"#).unwrap_err().to_string();
     assert!(err.contains("k.action.q99"), "{err}");
     Ok(())
 }
@@ -619,25 +473,12 @@ fn openpi_norm_stats() -> Result<()> {
     assert!(s.action.q01.is_none());
 
     std::fs::create_dir_all(dir.join("assets").join("droid"))?;
-    std::fs::copy(
-        asset.join("norm_stats.json"),
-        dir.join("assets/droid/norm_stats.json"),
-    )?;
-    let msg = checkpoint::openpi_norm_stats_path(&dir, None)
-        .unwrap_err()
-        .to_string();
+    std::fs::copy(asset.join("norm_stats.json"), dir.join("assets/droid/norm_stats.json"))?;
+    let msg = checkpoint::openpi_norm_stats_path(&dir, None).unwrap_err().to_string();
     assert!(msg.contains("droid") && msg.contains("trossen"), "{msg}");
-    let msg = checkpoint::openpi_norm_stats_path(&dir, Some("aloha"))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        msg.contains("aloha") && msg.contains("droid") && msg.contains("trossen"),
-        "{msg}"
-    );
-    assert_eq!(
-        checkpoint::openpi_norm_stats_path(&dir, Some("droid"))?,
-        dir.join("assets/droid/norm_stats.json")
-    );
+    let msg = checkpoint::openpi_norm_stats_path(&dir, Some("aloha")).unwrap_err().to_string();
+    assert!(msg.contains("aloha") && msg.contains("droid") && msg.contains("trossen"), "{msg}");
+    assert_eq!(checkpoint::openpi_norm_stats_path(&dir, Some("droid"))?, dir.join("assets/droid/norm_stats.json"));
     Ok(())
 }
 
@@ -646,15 +487,9 @@ fn openpi_norm_stats() -> Result<()> {
 #[test]
 fn tokenizer_ids_match_python() -> Result<()> {
     let tok = checkpoint::load_tokenizer(fixture(""))?;
-    let want: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture(
-        "tokenizer.expected.json",
-    ))?)?;
+    let want: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture("tokenizer.expected.json"))?)?;
     for (token, id) in want["special"].as_object().expect("special") {
-        assert_eq!(
-            checkpoint::token_id(&tok, token)? as u64,
-            id.as_u64().expect("id"),
-            "{token}"
-        );
+        assert_eq!(checkpoint::token_id(&tok, token)? as u64, id.as_u64().expect("id"), "{token}");
     }
     assert_eq!(checkpoint::token_id(&tok, "<s>")?, 1);
     assert_eq!(checkpoint::token_id(&tok, "</s>")?, 2);
@@ -665,10 +500,7 @@ fn tokenizer_ids_match_python() -> Result<()> {
         assert_eq!(got.get_ids(), ids.as_slice(), "{text:?}");
     }
     let err = checkpoint::token_id(&tok, "<PAD>").unwrap_err();
-    assert!(
-        matches!(err, Error::MissingToken { ref token } if token == "<PAD>"),
-        "{err:?}"
-    );
+    assert!(matches!(err, Error::MissingToken { ref token } if token == "<PAD>"), "{err:?}");
     assert!(err.to_string().contains("<PAD>"));
 
     let empty = tmpdir("no-tokenizer");
@@ -700,12 +532,7 @@ fn fake_cache() -> Result<(PathBuf, PathBuf, PathBuf)> {
 }
 
 fn offline(cache: &Path) -> HubOptions {
-    HubOptions {
-        cache_dir: cache.to_path_buf(),
-        offline: true,
-        endpoint: None,
-        token: None,
-    }
+    HubOptions { cache_dir: cache.to_path_buf(), offline: true, endpoint: None, token: None }
 }
 
 #[test]
@@ -715,10 +542,7 @@ fn hf_cache_resolution_offline() -> Result<()> {
     assert_eq!(checkpoint::resolve_with("hf://org/repo", &opts)?, main);
     assert_eq!(checkpoint::resolve_with("hf://org/repo@main", &opts)?, main);
     assert_eq!(checkpoint::resolve_with("hf://org/repo@v1", &opts)?, v1);
-    assert_eq!(
-        checkpoint::resolve_with("hf://org/repo@fedc9876", &opts)?,
-        v1
-    );
+    assert_eq!(checkpoint::resolve_with("hf://org/repo@fedc9876", &opts)?, v1);
 
     let err = checkpoint::resolve_with("hf://org/other", &opts).unwrap_err();
     let msg = err.to_string();
@@ -728,37 +552,17 @@ fn hf_cache_resolution_offline() -> Result<()> {
     let err = checkpoint::resolve_with("hf://org/repo@v2", &opts).unwrap_err();
     assert!(err.to_string().contains("hf://org/repo@v2"), "{err}");
 
-    for bad in [
-        "hf://repo-only",
-        "hf://org/repo@",
-        "hf:///repo",
-        "hf://a/b/c",
-    ] {
+    for bad in ["hf://repo-only", "hf://org/repo@", "hf:///repo", "hf://a/b/c"] {
         let err = checkpoint::resolve_with(bad, &opts).unwrap_err();
         assert!(matches!(err, Error::Config(_)), "{bad}: {err:?}");
     }
-    assert_eq!(
-        checkpoint::parse_hf_spec("hf://org/repo@abc")?,
-        checkpoint::HfSpec {
-            repo_id: "org/repo".into(),
-            revision: "abc".into()
-        }
-    );
+    assert_eq!(checkpoint::parse_hf_spec("hf://org/repo@abc")?, checkpoint::HfSpec { repo_id: "org/repo".into(), revision: "abc".into() });
 
     // Local directories pass through; files and missing paths do not.
-    assert_eq!(
-        checkpoint::resolve_with(main.to_str().expect("utf8"), &opts)?,
-        main
-    );
+    assert_eq!(checkpoint::resolve_with(main.to_str().expect("utf8"), &opts)?, main);
     let file = main.join("config.json");
-    assert!(matches!(
-        checkpoint::resolve(file.to_str().expect("utf8")).unwrap_err(),
-        Error::Checkpoint { .. }
-    ));
-    assert!(matches!(
-        checkpoint::resolve(cache.join("nope").to_str().expect("utf8")).unwrap_err(),
-        Error::Io { .. }
-    ));
+    assert!(matches!(checkpoint::resolve(file.to_str().expect("utf8")).unwrap_err(), Error::Checkpoint { .. }));
+    assert!(matches!(checkpoint::resolve(cache.join("nope").to_str().expect("utf8")).unwrap_err(), Error::Io { .. }));
     Ok(())
 }
 
@@ -785,10 +589,7 @@ fn hf_download_failure_is_clear() -> Result<()> {
 #[test]
 fn hub_options_from_env() -> Result<()> {
     let (cache, main, _) = fake_cache()?;
-    let saved: Vec<(&str, Option<String>)> = ["HF_HUB_CACHE", "HF_HOME", "HF_HUB_OFFLINE"]
-        .into_iter()
-        .map(|k| (k, std::env::var(k).ok()))
-        .collect();
+    let saved: Vec<(&str, Option<String>)> = ["HF_HUB_CACHE", "HF_HOME", "HF_HUB_OFFLINE"].into_iter().map(|k| (k, std::env::var(k).ok())).collect();
 
     std::env::set_var("HF_HUB_CACHE", &cache);
     std::env::set_var("HF_HOME", "/nonexistent-hf-home");

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
-use serde::Deserialize;
 use common::{fixed_noise, fixture, load_png, noise_and_seed, NoiseSpec};
+use serde::Deserialize;
 use vla_models::checkpoint::convert_checkpoint;
 use vla_models::ensemble::AdaptiveEnsembler;
 use vla_models::heads::dit::{cosine_betas, ddim_timesteps, section_timesteps};

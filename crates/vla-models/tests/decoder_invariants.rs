@@ -59,9 +59,8 @@ fn kv_cache_decoding_equals_the_full_causal_forward() -> Result<()> {
 
 fn with_uaor(d: &Decoder, x: &Tensor, mask: &AttentionMask, params: Params, positions: Vec<usize>) -> Result<(Tensor, Vec<bool>)> {
     let batch = x.dim(0)?;
-    let samples: Vec<UaorSample> = (0..batch)
-        .map(|b| Ok(UaorSample { memory: Some(x.get(b)?.narrow(0, 1, 5)?), action_positions: positions.clone() }))
-        .collect::<Result<_>>()?;
+    let samples: Vec<UaorSample> =
+        (0..batch).map(|b| Ok(UaorSample { memory: Some(x.get(b)?.narrow(0, 1, 5)?), action_positions: positions.clone() })).collect::<Result<_>>()?;
     let reqs = (0..batch).map(|_| SampleRequest { params: Some(params.clone()), trace: true }).collect();
     let mut c = Controller::new(d.num_layers(), reqs)?;
     let out = d.forward(DecoderInput::new(x, mask).with_uaor(Uaor { controller: &mut c, samples: &samples }))?;
@@ -98,10 +97,7 @@ fn an_answer_does_not_depend_on_batch_mates_or_padding() -> Result<()> {
         UaorSample { memory: Some(other.get(0)?.narrow(0, 1, 5)?), action_positions: vec![6, 7, 8] },
         UaorSample { memory: Some(alone.get(0)?.narrow(0, 1, 5)?), action_positions: vec![6, 7, 8] },
     ];
-    let reqs = vec![
-        SampleRequest { params: Some(Params { gamma: 0.0, ..params.clone() }), trace: true },
-        SampleRequest { params: Some(params), trace: true },
-    ];
+    let reqs = vec![SampleRequest { params: Some(Params { gamma: 0.0, ..params.clone() }), trace: true }, SampleRequest { params: Some(params), trace: true }];
     let mut c = Controller::new(d.num_layers(), reqs)?;
     let out = d.forward(DecoderInput::new(&batch, &mask).with_uaor(Uaor { controller: &mut c, samples: &samples }))?;
     let in_batch = out.hidden.get(1)?.narrow(0, 0, 9)?.unsqueeze(0)?;

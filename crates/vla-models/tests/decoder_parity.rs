@@ -97,21 +97,12 @@ fn run_case(m: &Model, case: &Case, embeds: &Tensor) -> Result<RunOut> {
     let samples: Vec<UaorSample> = (0..f.valid_len.len())
         .map(|b| -> Result<UaorSample> {
             let [s, e] = f.memory_rows[b];
-            Ok(UaorSample {
-                memory: Some(embeds.get(b)?.narrow(0, s, e - s)?),
-                action_positions: f.action_positions[b].clone(),
-            })
+            Ok(UaorSample { memory: Some(embeds.get(b)?.narrow(0, s, e - s)?), action_positions: f.action_positions[b].clone() })
         })
         .collect::<Result<_>>()?;
-    let requests = (0..samples.len())
-        .map(|_| SampleRequest { params: case.uaor.clone(), trace: case.uaor.is_some() })
-        .collect();
+    let requests = (0..samples.len()).map(|_| SampleRequest { params: case.uaor.clone(), trace: case.uaor.is_some() }).collect();
     let mut controller = Controller::new(m.decoder.num_layers(), requests)?;
-    let out = m.decoder.forward(
-        DecoderInput::new(embeds, &mask)
-            .with_uaor(Uaor { controller: &mut controller, samples: &samples })
-            .collecting_layers(),
-    )?;
+    let out = m.decoder.forward(DecoderInput::new(embeds, &mask).with_uaor(Uaor { controller: &mut controller, samples: &samples }).collecting_layers())?;
     let traces = controller.traces();
     let entropy = traces.iter().flatten().map(|t| t.layers.iter().map(|l| l.entropy.unwrap_or(f32::NAN)).collect()).collect();
     let injected = traces.iter().flatten().map(|t| t.layers.iter().map(|l| l.injected).collect()).collect();
@@ -198,7 +189,12 @@ fn a_perturbed_reference_fails_parity() -> Result<()> {
     };
     ensure!(check_case(&bent, off, &run_case(&bent, off, embeds)?, TOL).is_err(), "perturbed weight passed");
     let case = m.fixture.cases.iter().find(|c| c.name == "causal_entropy_g050_a030").context("case")?;
-    let mut never = Case { name: case.name.clone(), mask: MaskSpec { kind: case.mask.kind.clone(), block_ids: case.mask.block_ids.clone() }, uaor: case.uaor.clone(), expected: None };
+    let mut never = Case {
+        name: case.name.clone(),
+        mask: MaskSpec { kind: case.mask.kind.clone(), block_ids: case.mask.block_ids.clone() },
+        uaor: case.uaor.clone(),
+        expected: None,
+    };
     if let Some(p) = never.uaor.as_mut() {
         p.gamma = 1.0;
     }

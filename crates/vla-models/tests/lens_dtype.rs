@@ -12,7 +12,8 @@ use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 
 fn observation(o: &Value) -> Result<Observation> {
-    let images = o["images"].as_array().into_iter().flatten().map(|f| load_png(&fixture("openvla-oft").join(f.as_str().unwrap_or("")))).collect::<Result<_>>()?;
+    let images =
+        o["images"].as_array().into_iter().flatten().map(|f| load_png(&fixture("openvla-oft").join(f.as_str().unwrap_or("")))).collect::<Result<_>>()?;
     let proprio = o["proprio"].as_array().into_iter().flatten().filter_map(|v| v.as_f64()).map(|v| v as f32).collect();
     Ok(Observation { images, proprio: Some(proprio), instruction: o["instruction"].as_str().unwrap_or("").into() })
 }

@@ -9,8 +9,8 @@ use std::path::PathBuf;
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device};
-use serde::Deserialize;
 use common::{fixture, load_png};
+use serde::Deserialize;
 use vla_models::image::{pil_resize, PilFilter};
 use vla_models::policies::llava_vla::{composite, BinTokenizer, LlavaOptions, LlavaVla};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
@@ -288,7 +288,14 @@ fn synth_tiny_checkpoint_loads_and_decodes() -> Result<()> {
     let info = policy.info();
     ensure!(info.cameras == ["static", "gripper"] && info.horizon == 5 && info.action_dim == 7 && info.proprio_dim == Some(15));
     let o = &expected()?.observations[0];
-    let case = Case { name: "synth".into(), uaor: Some(uaor::Params { gamma: 0.85, alpha: 0.06, ..Default::default() }), tokens: vec![], actions: vec![], steps: None, include_newline: None };
+    let case = Case {
+        name: "synth".into(),
+        uaor: Some(uaor::Params { gamma: 0.85, alpha: 0.06, ..Default::default() }),
+        tokens: vec![],
+        actions: vec![],
+        steps: None,
+        include_newline: None,
+    };
     let pred = policy.predict(&[(observation(o)?, request(&case))])?.pop().context("no prediction")?;
     ensure!(pred.actions.len() == 5 && pred.actions.iter().all(|a| a.len() == 7 && (a[6] == 1.0 || a[6] == -1.0)));
     let Some(PolicyTrace::Steps { steps }) = pred.trace else { anyhow::bail!("no per-step trace") };

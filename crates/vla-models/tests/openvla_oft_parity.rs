@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
 use candle_core::DType;
-use serde::Deserialize;
 use common::{fixture, load_png, rel_err};
+use serde::Deserialize;
 use vla_models::policies::openvla_oft::{EntropyPositions, OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 

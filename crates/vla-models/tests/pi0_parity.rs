@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
-use serde::Deserialize;
 use common::{fixed_noise, fixture, load_png, noise_and_seed, rel_err, NoiseSpec};
+use serde::Deserialize;
 use vla_models::policies::pi0::{Pi0, Pi0Options};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 

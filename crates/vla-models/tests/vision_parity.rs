@@ -7,9 +7,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use vla_models::vision::{
-    pixels_from_rgb8, FusedBackbone, PixelNorm, PrismaticVisionConfig, ViTConfig, VisionTransformer,
-};
+use vla_models::vision::{pixels_from_rgb8, FusedBackbone, PixelNorm, PrismaticVisionConfig, ViTConfig, VisionTransformer};
 use vla_models::Error;
 
 const TOL_F32: f64 = 1e-4;
@@ -18,36 +16,24 @@ const FEAT: &str = "vision_backbone.featurizer";
 const FUSED: &str = "vision_backbone.fused_featurizer";
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/vision")
-        .join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/vision").join(name)
 }
 
 fn config() -> Result<PrismaticVisionConfig> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(fixture(
-        "config.json",
-    ))?)?)
+    Ok(serde_json::from_str(&std::fs::read_to_string(fixture("config.json"))?)?)
 }
 
 fn io() -> Result<HashMap<String, Tensor>> {
-    Ok(candle_core::safetensors::load(
-        fixture("io.safetensors"),
-        &Device::Cpu,
-    )?)
+    Ok(candle_core::safetensors::load(fixture("io.safetensors"), &Device::Cpu)?)
 }
 
 fn weights() -> Result<HashMap<String, Tensor>> {
-    Ok(candle_core::safetensors::load(
-        fixture("model.safetensors"),
-        &Device::Cpu,
-    )?)
+    Ok(candle_core::safetensors::load(fixture("model.safetensors"), &Device::Cpu)?)
 }
 
 fn mmaped(dtype: DType) -> Result<VarBuilder<'static>> {
     // SAFETY: the fixture file is not modified while the test runs.
-    Ok(unsafe {
-        VarBuilder::from_mmaped_safetensors(&[fixture("model.safetensors")], dtype, &Device::Cpu)?
-    })
+    Ok(unsafe { VarBuilder::from_mmaped_safetensors(&[fixture("model.safetensors")], dtype, &Device::Cpu)? })
 }
 
 /// max |a - b| / max |b|, in f32.
@@ -96,20 +82,12 @@ fn every_block_of_each_backbone_matches_timm() -> Result<()> {
         let x = pixels.narrow(1, first_channel, 3)?;
         let name = prefix.rsplit('.').next().unwrap_or(prefix);
         for k in [0, cfg.depth - 2, cfg.depth - 1] {
-            let err = rel_err(
-                &vit.forward_features_of_block(&x, k)?,
-                &io[&format!("expected.{name}.block{k}")],
-            )?;
+            let err = rel_err(&vit.forward_features_of_block(&x, k)?, &io[&format!("expected.{name}.block{k}")])?;
             println!("{name} block {k} rel err {err:.3e}");
             assert!(err <= TOL_F32, "{name} block {k}: rel err {err}");
         }
         let pen = vit.forward_penultimate(&x)?;
-        assert!(
-            rel_err(
-                &pen,
-                &io[&format!("expected.{name}.block{}", cfg.depth - 2)]
-            )? <= TOL_F32
-        );
+        assert!(rel_err(&pen, &io[&format!("expected.{name}.block{}", cfg.depth - 2)])? <= TOL_F32);
     }
     Ok(())
 }
@@ -117,26 +95,16 @@ fn every_block_of_each_backbone_matches_timm() -> Result<()> {
 /// pos_embed covering cls + registers (timm `no_embed_class=False`), LayerScale named `gamma`.
 #[test]
 fn embed_class_vit_with_gamma_names_matches_timm() -> Result<()> {
-    let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture("embed_class.json"))?)?;
+    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture("embed_class.json"))?)?;
     let id = meta["timm_model_id"].as_str().unwrap_or_default();
     let cfg = ViTConfig::from_timm_id(id)?.with_timm_args(&meta["timm_model_args"])?;
     assert!(!cfg.no_embed_class && cfg.num_prefix_tokens() == 3);
-    let vb = unsafe {
-        VarBuilder::from_mmaped_safetensors(
-            &[fixture("embed_class.safetensors")],
-            DType::F32,
-            &Device::Cpu,
-        )?
-    };
+    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[fixture("embed_class.safetensors")], DType::F32, &Device::Cpu)? };
     let vit = VisionTransformer::with_blocks(&cfg, vb, cfg.depth)?;
     let io = io()?;
     let x = io["input.pixels"].narrow(1, 0, 3)?;
     for k in 0..cfg.depth {
-        let err = rel_err(
-            &vit.forward_features_of_block(&x, k)?,
-            &io[&format!("expected.embed_class.block{k}")],
-        )?;
+        let err = rel_err(&vit.forward_features_of_block(&x, k)?, &io[&format!("expected.embed_class.block{k}")])?;
         println!("embed_class block {k} rel err {err:.3e}");
         assert!(err <= TOL_F32, "block {k}: rel err {err}");
     }
@@ -145,19 +113,13 @@ fn embed_class_vit_with_gamma_names_matches_timm() -> Result<()> {
 
 #[test]
 fn perturbed_weight_breaks_parity() -> Result<()> {
-    for name in [
-        format!("{FEAT}.blocks.0.attn.qkv.weight"),
-        format!("{FUSED}.blocks.1.mlp.fc2.bias"),
-    ] {
+    for name in [format!("{FEAT}.blocks.0.attn.qkv.weight"), format!("{FUSED}.blocks.1.mlp.fc2.bias")] {
         let mut ts = weights()?;
         let t = ts.remove(&name).expect("tensor in fixture");
         ts.insert(name.clone(), (t + 1e-2)?);
         let err = fused_err(VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu))?;
         println!("perturbed {name}: rel err {err:.3e}");
-        assert!(
-            err > 2.0 * TOL_F32,
-            "perturbing {name} went unnoticed: rel err {err}"
-        );
+        assert!(err > 2.0 * TOL_F32, "perturbing {name} went unnoticed: rel err {err}");
     }
     Ok(())
 }
@@ -170,10 +132,7 @@ fn missing_tensor_is_named() -> Result<()> {
     let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
     let err = FusedBackbone::new(&config()?, vb.pp("vision_backbone")).expect_err("must fail");
     assert!(err.to_string().contains(&name), "{err}");
-    assert!(
-        matches!(err, Error::MissingTensor { ref expected, .. } if expected == &vec![119, 32]),
-        "{err}"
-    );
+    assert!(matches!(err, Error::MissingTensor { ref expected, .. } if expected == &vec![119, 32]), "{err}");
     Ok(())
 }
 
@@ -181,16 +140,10 @@ fn missing_tensor_is_named() -> Result<()> {
 fn shape_mismatch_is_named() -> Result<()> {
     let name = format!("{FEAT}.pos_embed");
     let mut ts = weights()?;
-    ts.insert(
-        name.clone(),
-        Tensor::zeros((1, 17, 24), DType::F32, &Device::Cpu)?,
-    );
+    ts.insert(name.clone(), Tensor::zeros((1, 17, 24), DType::F32, &Device::Cpu)?);
     let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
     let err = FusedBackbone::new(&config()?, vb.pp("vision_backbone")).expect_err("must fail");
-    assert!(
-        matches!(err, Error::ShapeMismatch { ref name, .. } if name.ends_with("featurizer.pos_embed")),
-        "{err}"
-    );
+    assert!(matches!(err, Error::ShapeMismatch { ref name, .. } if name.ends_with("featurizer.pos_embed")), "{err}");
     Ok(())
 }
 
@@ -200,9 +153,7 @@ fn unused_tensors_are_not_required() -> Result<()> {
     let unused = |k: &str| {
         [FEAT, FUSED].iter().any(|p| {
             let rest = k.strip_prefix(p).unwrap_or_default();
-            rest.starts_with(".blocks.2.")
-                || rest.starts_with(".norm.")
-                || rest.starts_with(".attn_pool.")
+            rest.starts_with(".blocks.2.") || rest.starts_with(".norm.") || rest.starts_with(".attn_pool.")
         })
     };
     let ts: HashMap<_, _> = weights()?.into_iter().filter(|(k, _)| !unused(k)).collect();
@@ -215,10 +166,7 @@ fn unused_tensors_are_not_required() -> Result<()> {
 /// Prismatic's `scale_factor` and timm's `gamma` are the same LayerScale.
 #[test]
 fn layer_scale_accepts_timm_gamma_name() -> Result<()> {
-    let ts: HashMap<_, _> = weights()?
-        .into_iter()
-        .map(|(k, v)| (k.replace(".scale_factor", ".gamma"), v))
-        .collect();
+    let ts: HashMap<_, _> = weights()?.into_iter().map(|(k, v)| (k.replace(".scale_factor", ".gamma"), v)).collect();
     assert!(ts.keys().any(|k| k.ends_with("ls1.gamma")));
     let err = fused_err(VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu))?;
     assert!(err <= TOL_F32, "rel err {err}");
@@ -232,74 +180,26 @@ fn pixels_from_rgb8_matches_torch() -> Result<()> {
     let (n, h, w, _) = io["input.rgb8"].dims4()?;
     let images: Vec<&[u8]> = rgb.chunks(h * w * 3).collect();
     assert_eq!(images.len(), n);
-    let out = pixels_from_rgb8(
-        &images,
-        (h, w),
-        &PixelNorm::PRISMATIC_FUSED,
-        &Device::Cpu,
-        DType::F32,
-    )?;
-    let diff = (out - &io["expected.pixels_from_rgb8"])?
-        .abs()?
-        .max_all()?
-        .to_scalar::<f32>()?;
+    let out = pixels_from_rgb8(&images, (h, w), &PixelNorm::PRISMATIC_FUSED, &Device::Cpu, DType::F32)?;
+    let diff = (out - &io["expected.pixels_from_rgb8"])?.abs()?.max_all()?.to_scalar::<f32>()?;
     assert_eq!(diff, 0.0, "normalization must be bit-exact with torch f32");
-    assert!(pixels_from_rgb8(
-        &[&rgb[..10]],
-        (h, w),
-        &[PixelNorm::SIGLIP],
-        &Device::Cpu,
-        DType::F32
-    )
-    .is_err());
+    assert!(pixels_from_rgb8(&[&rgb[..10]], (h, w), &[PixelNorm::SIGLIP], &Device::Cpu, DType::F32).is_err());
     Ok(())
 }
 
 #[test]
 fn official_id_table() -> Result<()> {
     let dino = ViTConfig::from_timm_id("vit_large_patch14_reg4_dinov2.lvd142m")?;
-    assert_eq!(
-        (
-            dino.embed_dim,
-            dino.depth,
-            dino.num_heads,
-            dino.mlp_hidden()
-        ),
-        (1024, 24, 16, 4096)
-    );
-    assert_eq!(
-        (
-            dino.num_patches(),
-            dino.num_prefix_tokens(),
-            dino.penultimate_block()?
-        ),
-        (256, 5, 22)
-    );
+    assert_eq!((dino.embed_dim, dino.depth, dino.num_heads, dino.mlp_hidden()), (1024, 24, 16, 4096));
+    assert_eq!((dino.num_patches(), dino.num_prefix_tokens(), dino.penultimate_block()?), (256, 5, 22));
     assert!(dino.no_embed_class && dino.init_values == Some(1e-5) && dino.img_size == 224);
     let siglip = ViTConfig::from_timm_id("vit_so400m_patch14_siglip_224")?;
-    assert_eq!(
-        (
-            siglip.embed_dim,
-            siglip.depth,
-            siglip.num_heads,
-            siglip.mlp_hidden()
-        ),
-        (1152, 27, 16, 4304)
-    );
-    assert_eq!(
-        (
-            siglip.num_patches(),
-            siglip.num_prefix_tokens(),
-            siglip.penultimate_block()?
-        ),
-        (256, 0, 25)
-    );
+    assert_eq!((siglip.embed_dim, siglip.depth, siglip.num_heads, siglip.mlp_hidden()), (1152, 27, 16, 4304));
+    assert_eq!((siglip.num_patches(), siglip.num_prefix_tokens(), siglip.penultimate_block()?), (256, 0, 25));
     assert!(siglip.init_values.is_none() && siglip.global_pool == "map" && siglip.head_dim() == 72);
     assert!(ViTConfig::from_timm_id("vit_base_patch16_224").is_err());
     // Unknown timm kwargs are refused rather than ignored.
-    assert!(dino
-        .with_timm_args(&serde_json::json!({"pre_norm": true}))
-        .is_err());
+    assert!(dino.with_timm_args(&serde_json::json!({"pre_norm": true})).is_err());
     Ok(())
 }
 
@@ -312,19 +212,10 @@ fn official_config_without_args() -> Result<()> {
         "text_config": {"vocab_size": 32064}
     }))?;
     let cfgs = cfg.vit_configs()?;
-    assert_eq!(
-        cfgs[0],
-        ViTConfig::from_timm_id("vit_large_patch14_reg4_dinov2")?
-    );
+    assert_eq!(cfgs[0], ViTConfig::from_timm_id("vit_large_patch14_reg4_dinov2")?);
     assert_eq!(cfgs[1].embed_dim, 1152);
-    let single = PrismaticVisionConfig {
-        use_fused_vision_backbone: false,
-        ..cfg.clone()
-    };
-    assert!(
-        single.vit_configs().is_err(),
-        "two ids for a single backbone"
-    );
+    let single = PrismaticVisionConfig { use_fused_vision_backbone: false, ..cfg.clone() };
+    assert!(single.vit_configs().is_err(), "two ids for a single backbone");
     Ok(())
 }
 
@@ -345,10 +236,7 @@ fn single_backbone_mode_uses_featurizer_only() -> Result<()> {
     let out = backbone.forward(&x)?;
     let expected = io["expected.fused"].narrow(2, 0, 24)?;
     assert!(rel_err(&out, &expected)? <= TOL_F32);
-    assert!(
-        backbone.forward(&pixels.narrow(1, 0, 4)?).is_err(),
-        "4 channels is not n × 3"
-    );
+    assert!(backbone.forward(&pixels.narrow(1, 0, 4)?).is_err(), "4 channels is not n × 3");
     Ok(())
 }
 
@@ -356,14 +244,8 @@ fn single_backbone_mode_uses_featurizer_only() -> Result<()> {
 fn wrong_input_shape_is_rejected() -> Result<()> {
     let backbone = FusedBackbone::new(&config()?, mmaped(DType::F32)?.pp("vision_backbone"))?;
     let bad = Tensor::zeros((1, 9, 28, 28), DType::F32, &Device::Cpu)?;
-    assert!(matches!(
-        backbone.forward(&bad),
-        Err(Error::InvalidInput { .. })
-    ));
+    assert!(matches!(backbone.forward(&bad), Err(Error::InvalidInput { .. })));
     let bad = Tensor::zeros((1, 6, 32, 32), DType::F32, &Device::Cpu)?;
-    assert!(matches!(
-        backbone.forward(&bad),
-        Err(Error::InvalidInput { .. })
-    ));
+    assert!(matches!(backbone.forward(&bad), Err(Error::InvalidInput { .. })));
     Ok(())
 }

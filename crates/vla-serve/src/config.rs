@@ -199,11 +199,9 @@ pub fn parse_device(s: &str) -> Result<DeviceName, String> {
     match s {
         "cpu" => Ok(DeviceName::Cpu),
         "cuda" => Ok(DeviceName::Cuda(0)),
-        other => other
-            .strip_prefix("cuda:")
-            .and_then(|n| n.parse().ok())
-            .map(DeviceName::Cuda)
-            .ok_or_else(|| format!("`{other}` is not one of cpu, cuda, cuda:N")),
+        other => {
+            other.strip_prefix("cuda:").and_then(|n| n.parse().ok()).map(DeviceName::Cuda).ok_or_else(|| format!("`{other}` is not one of cpu, cuda, cuda:N"))
+        }
     }
 }
 

@@ -25,14 +25,9 @@ mod weights;
 mod write;
 
 pub use resolve::{cache_repo_dir, parse_hf_spec, resolve, resolve_with, HfSpec, HubOptions};
-pub use stats::{
-    load_openpi_norm_stats, openpi_norm_stats_path, DatasetStatistics, DatasetStats, NormStats, RobotObsStats,
-};
+pub use stats::{load_openpi_norm_stats, openpi_norm_stats_path, DatasetStatistics, DatasetStats, NormStats, RobotObsStats};
 pub use tokenizer::{load_tokenizer, token_id, Tokenizer};
-pub use torch::{
-    find_oft_head, find_single_file, load_state_dict, read_nested_state_dict, strip_prefix,
-    HeadFile, TorchArchive, TorchTensorInfo,
-};
-pub use weights::{convert, get_checked, Weights, INDEX_FILE, SINGLE_FILE};
+pub use torch::{find_oft_head, find_single_file, load_state_dict, read_nested_state_dict, strip_prefix, HeadFile, TorchArchive, TorchTensorInfo};
 pub(crate) use weights::zeroed_f32;
+pub use weights::{convert, get_checked, Weights, INDEX_FILE, SINGLE_FILE};
 pub use write::{convert_checkpoint, write_json, ShardWriter, TorchLayout};

@@ -52,36 +52,19 @@ impl HubOptions {
         } else if let Some(xdg) = var("XDG_CACHE_HOME") {
             PathBuf::from(xdg).join("huggingface").join("hub")
         } else if let Some(home) = var("HOME").or_else(|| var("USERPROFILE")) {
-            PathBuf::from(home)
-                .join(".cache")
-                .join("huggingface")
-                .join("hub")
+            PathBuf::from(home).join(".cache").join("huggingface").join("hub")
         } else {
-            return Err(Error::Config(
-                "cannot locate the Hugging Face cache: set HF_HUB_CACHE or HF_HOME".into(),
-            ));
+            return Err(Error::Config("cannot locate the Hugging Face cache: set HF_HUB_CACHE or HF_HOME".into()));
         };
-        let offline = var("HF_HUB_OFFLINE").is_some_and(|v| {
-            matches!(
-                v.trim().to_ascii_lowercase().as_str(),
-                "1" | "true" | "yes" | "on"
-            )
-        });
-        Ok(Self {
-            cache_dir,
-            offline,
-            endpoint: var("HF_ENDPOINT"),
-            token: var("HF_TOKEN"),
-        })
+        let offline = var("HF_HUB_OFFLINE").is_some_and(|v| matches!(v.trim().to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "on"));
+        Ok(Self { cache_dir, offline, endpoint: var("HF_ENDPOINT"), token: var("HF_TOKEN") })
     }
 }
 
 /// Parse `hf://org/repo[@revision]`.
 pub fn parse_hf_spec(spec: &str) -> Result<HfSpec> {
     let bad = |why: &str| Error::Config(format!("checkpoint `{spec}`: {why}"));
-    let rest = spec
-        .strip_prefix(HF_SCHEME)
-        .ok_or_else(|| bad("not an hf:// spec"))?;
+    let rest = spec.strip_prefix(HF_SCHEME).ok_or_else(|| bad("not an hf:// spec"))?;
     let (repo_id, revision) = match rest.split_once('@') {
         Some((repo, rev)) => (repo, rev),
         None => (rest, "main"),
@@ -93,10 +76,7 @@ pub fn parse_hf_spec(spec: &str) -> Result<HfSpec> {
     if revision.is_empty() {
         return Err(bad("empty revision after `@`"));
     }
-    Ok(HfSpec {
-        repo_id: repo_id.to_string(),
-        revision: revision.to_string(),
-    })
+    Ok(HfSpec { repo_id: repo_id.to_string(), revision: revision.to_string() })
 }
 
 /// `<cache>/models--org--repo`.
@@ -141,10 +121,7 @@ pub fn resolve_with(spec: &str, opts: &HubOptions) -> Result<PathBuf> {
     tracing::info!(%hf, cache = %opts.cache_dir.display(), "downloading checkpoint");
     download(&hf, opts).map_err(|why| Error::Checkpoint {
         path: repo_dir,
-        message: format!(
-            "{hf} is not in the local Hugging Face cache ({}) and cannot be fetched: {why}",
-            opts.cache_dir.display()
-        ),
+        message: format!("{hf} is not in the local Hugging Face cache ({}) and cannot be fetched: {why}", opts.cache_dir.display()),
     })
 }
 
@@ -152,10 +129,7 @@ fn resolve_local(spec: &str) -> Result<PathBuf> {
     let path = PathBuf::from(spec);
     match std::fs::metadata(&path) {
         Ok(m) if m.is_dir() => Ok(path),
-        Ok(_) => Err(Error::Checkpoint {
-            path,
-            message: "is not a directory (a checkpoint is a directory or hf://org/repo)".into(),
-        }),
+        Ok(_) => Err(Error::Checkpoint { path, message: "is not a directory (a checkpoint is a directory or hf://org/repo)".into() }),
         Err(source) => Err(Error::Io { path, source }),
     }
 }
@@ -193,26 +167,14 @@ fn download(hf: &HfSpec, opts: &HubOptions) -> std::result::Result<PathBuf, Stri
         builder = builder.with_token(opts.token.clone());
     }
     let api = builder.build().map_err(|e| e.to_string())?;
-    let repo = api.repo(Repo::with_revision(
-        hf.repo_id.clone(),
-        RepoType::Model,
-        hf.revision.clone(),
-    ));
-    let info = repo
-        .info()
-        .map_err(|e| format!("listing the repository: {e}"))?;
+    let repo = api.repo(Repo::with_revision(hf.repo_id.clone(), RepoType::Model, hf.revision.clone()));
+    let info = repo.info().map_err(|e| format!("listing the repository: {e}"))?;
     for sibling in &info.siblings {
         tracing::info!(file = %sibling.rfilename, %hf, "fetching");
-        repo.get(&sibling.rfilename)
-            .map_err(|e| format!("downloading `{}`: {e}", sibling.rfilename))?;
+        repo.get(&sibling.rfilename).map_err(|e| format!("downloading `{}`: {e}", sibling.rfilename))?;
     }
     let repo_dir = cache_repo_dir(&opts.cache_dir, &hf.repo_id);
     cached_snapshot(&repo_dir, &hf.revision)
         .or_else(|| cached_snapshot(&repo_dir, &info.sha))
-        .ok_or_else(|| {
-            format!(
-                "downloaded, but no snapshot for commit {} in the cache",
-                info.sha
-            )
-        })
+        .ok_or_else(|| format!("downloaded, but no snapshot for commit {} in the cache", info.sha))
 }

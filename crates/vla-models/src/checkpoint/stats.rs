@@ -42,10 +42,7 @@ pub struct NormStats {
 
 impl NormStats {
     fn field<'a>(&self, name: &str, v: &'a Option<Vec<f64>>) -> Result<&'a [f64]> {
-        v.as_deref().ok_or_else(|| Error::Checkpoint {
-            path: self.source.0.clone(),
-            message: format!("`{}.{name}` is missing", self.source.1),
-        })
+        v.as_deref().ok_or_else(|| Error::Checkpoint { path: self.source.0.clone(), message: format!("`{}.{name}` is missing", self.source.1) })
     }
     pub fn mean(&self) -> Result<&[f64]> {
         self.field("mean", &self.mean)
@@ -68,11 +65,7 @@ impl NormStats {
 
     /// The number of dimensions (all present arrays agree; checked on load).
     pub fn dim(&self) -> usize {
-        self.arrays()
-            .map(|(_, v)| v.len())
-            .chain(self.mask.as_ref().map(Vec::len))
-            .next()
-            .unwrap_or(0)
+        self.arrays().map(|(_, v)| v.len()).chain(self.mask.as_ref().map(Vec::len)).next().unwrap_or(0)
     }
 
     /// The mask, or all `true` when the file has none.
@@ -86,33 +79,20 @@ impl NormStats {
     }
 
     fn arrays(&self) -> impl Iterator<Item = (&'static str, &Vec<f64>)> {
-        [
-            ("mean", &self.mean),
-            ("std", &self.std),
-            ("min", &self.min),
-            ("max", &self.max),
-            ("q01", &self.q01),
-            ("q99", &self.q99),
-        ]
-        .into_iter()
-        .filter_map(|(n, v)| v.as_ref().map(|v| (n, v)))
+        [("mean", &self.mean), ("std", &self.std), ("min", &self.min), ("max", &self.max), ("q01", &self.q01), ("q99", &self.q99)]
+            .into_iter()
+            .filter_map(|(n, v)| v.as_ref().map(|v| (n, v)))
     }
 
     fn finish(mut self, path: &Path, context: String) -> Result<Self> {
         self.source = (path.to_path_buf(), context);
         let dim = self.dim();
-        let lens = self
-            .arrays()
-            .map(|(n, v)| (n, v.len()))
-            .chain(self.mask.as_ref().map(|m| ("mask", m.len())));
+        let lens = self.arrays().map(|(n, v)| (n, v.len())).chain(self.mask.as_ref().map(|m| ("mask", m.len())));
         for (name, len) in lens {
             if len != dim {
                 return Err(Error::Checkpoint {
                     path: path.to_path_buf(),
-                    message: format!(
-                        "`{}.{name}` has {len} values, other fields have {dim}",
-                        self.source.1
-                    ),
+                    message: format!("`{}.{name}` has {len} values, other fields have {dim}", self.source.1),
                 });
             }
         }
@@ -134,10 +114,9 @@ pub struct DatasetStats {
 impl DatasetStats {
     /// The proprio statistics, or an error naming the file and key.
     pub fn proprio(&self) -> Result<&NormStats> {
-        self.proprio.as_ref().ok_or_else(|| Error::Checkpoint {
-            path: self.action.source.0.clone(),
-            message: format!("`{}` has no proprio/state statistics", self.key),
-        })
+        self.proprio
+            .as_ref()
+            .ok_or_else(|| Error::Checkpoint { path: self.action.source.0.clone(), message: format!("`{}` has no proprio/state statistics", self.key) })
     }
 }
 
@@ -173,38 +152,22 @@ impl DatasetStatistics {
     /// Read `path`, or `path/dataset_statistics.json` when `path` is a directory.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let path = if path.is_dir() {
-            path.join(DATASET_STATISTICS)
-        } else {
-            path.to_path_buf()
-        };
-        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io {
-            path: path.clone(),
-            source,
-        })?;
+        let path = if path.is_dir() { path.join(DATASET_STATISTICS) } else { path.to_path_buf() };
+        let text = std::fs::read_to_string(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
         Self::from_json(&path, &text)
     }
 
     /// Parse the JSON text of a statistics file (`path` is used in messages).
     pub fn from_json(path: impl AsRef<Path>, text: &str) -> Result<Self> {
         let path = path.as_ref();
-        let raw: BTreeMap<String, serde_json::Value> =
-            serde_json::from_str(text).map_err(|source| Error::Json {
-                path: path.to_path_buf(),
-                source,
-            })?;
+        let raw: BTreeMap<String, serde_json::Value> = serde_json::from_str(text).map_err(|source| Error::Json { path: path.to_path_buf(), source })?;
         let mut entries = BTreeMap::new();
         for (key, value) in raw {
-            let e: RawEntry = serde_json::from_value(value).map_err(|e| Error::Checkpoint {
-                path: path.to_path_buf(),
-                message: format!("entry `{key}`: {e}"),
-            })?;
+            let e: RawEntry =
+                serde_json::from_value(value).map_err(|e| Error::Checkpoint { path: path.to_path_buf(), message: format!("entry `{key}`: {e}") })?;
             let stats = DatasetStats {
                 action: e.action.finish(path, format!("{key}.action"))?,
-                proprio: e
-                    .proprio
-                    .map(|p| p.finish(path, format!("{key}.proprio")))
-                    .transpose()?,
+                proprio: e.proprio.map(|p| p.finish(path, format!("{key}.proprio"))).transpose()?,
                 num_transitions: count(e.num_transitions),
                 num_trajectories: count(e.num_trajectories),
                 key: key.clone(),
@@ -212,15 +175,9 @@ impl DatasetStatistics {
             entries.insert(key, stats);
         }
         if entries.is_empty() {
-            return Err(Error::Checkpoint {
-                path: path.to_path_buf(),
-                message: "no dataset entries".into(),
-            });
+            return Err(Error::Checkpoint { path: path.to_path_buf(), message: "no dataset entries".into() });
         }
-        Ok(Self {
-            path: path.to_path_buf(),
-            entries,
-        })
+        Ok(Self { path: path.to_path_buf(), entries })
     }
 
     /// The file read.
@@ -243,21 +200,13 @@ impl DatasetStatistics {
     pub fn select(&self, unnorm_key: Option<&str>) -> Result<&DatasetStats> {
         let keys: Vec<&str> = self.keys().collect();
         match unnorm_key {
-            Some(k) => self.entries.get(k).ok_or_else(|| {
-                Error::Config(format!(
-                    "unnorm_key `{k}` is not in {}; available keys: {keys:?}",
-                    self.path.display()
-                ))
-            }),
-            None if self.entries.len() == 1 => {
-                Ok(self.entries.values().next().ok_or_else(|| {
-                    Error::Config(format!("no dataset entries in {}", self.path.display()))
-                })?)
+            Some(k) => {
+                self.entries.get(k).ok_or_else(|| Error::Config(format!("unnorm_key `{k}` is not in {}; available keys: {keys:?}", self.path.display())))
             }
-            None => Err(Error::Config(format!(
-                "{} has several dataset keys; set unnorm_key to one of {keys:?}",
-                self.path.display()
-            ))),
+            None if self.entries.len() == 1 => {
+                Ok(self.entries.values().next().ok_or_else(|| Error::Config(format!("no dataset entries in {}", self.path.display())))?)
+            }
+            None => Err(Error::Config(format!("{} has several dataset keys; set unnorm_key to one of {keys:?}", self.path.display()))),
         }
     }
 }
@@ -266,10 +215,7 @@ impl DatasetStatistics {
 /// [`DatasetStats`] (key = the asset directory name, `action` ← `actions`, `proprio` ← `state`).
 pub fn load_openpi_norm_stats(path: impl AsRef<Path>) -> Result<DatasetStats> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
     #[derive(Deserialize)]
     struct File {
         norm_stats: Inner,
@@ -280,25 +226,11 @@ pub fn load_openpi_norm_stats(path: impl AsRef<Path>) -> Result<DatasetStats> {
         #[serde(default)]
         state: Option<NormStats>,
     }
-    let f: File = serde_json::from_str(&text).map_err(|source| Error::Json {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let key = path
-        .parent()
-        .and_then(Path::file_name)
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let f: File = serde_json::from_str(&text).map_err(|source| Error::Json { path: path.to_path_buf(), source })?;
+    let key = path.parent().and_then(Path::file_name).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     Ok(DatasetStats {
-        action: f
-            .norm_stats
-            .actions
-            .finish(path, "norm_stats.actions".into())?,
-        proprio: f
-            .norm_stats
-            .state
-            .map(|s| s.finish(path, "norm_stats.state".into()))
-            .transpose()?,
+        action: f.norm_stats.actions.finish(path, "norm_stats.actions".into())?,
+        proprio: f.norm_stats.state.map(|s| s.finish(path, "norm_stats.state".into())).transpose()?,
         num_transitions: None,
         num_trajectories: None,
         key,
@@ -307,35 +239,18 @@ pub fn load_openpi_norm_stats(path: impl AsRef<Path>) -> Result<DatasetStats> {
 
 /// `<checkpoint>/assets/<asset_id>/norm_stats.json`. `None` is allowed only when exactly one
 /// asset directory has a `norm_stats.json`; otherwise (or for an unknown id) the error lists them.
-pub fn openpi_norm_stats_path(
-    checkpoint_dir: impl AsRef<Path>,
-    asset_id: Option<&str>,
-) -> Result<PathBuf> {
+pub fn openpi_norm_stats_path(checkpoint_dir: impl AsRef<Path>, asset_id: Option<&str>) -> Result<PathBuf> {
     let assets = checkpoint_dir.as_ref().join("assets");
     let mut ids: Vec<String> = std::fs::read_dir(&assets)
-        .map(|rd| {
-            rd.filter_map(|e| e.ok())
-                .filter(|e| e.path().join(NORM_STATS).is_file())
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .collect()
-        })
+        .map(|rd| rd.filter_map(|e| e.ok()).filter(|e| e.path().join(NORM_STATS).is_file()).map(|e| e.file_name().to_string_lossy().into_owned()).collect())
         .unwrap_or_default();
     ids.sort();
     match asset_id {
         Some(id) if ids.iter().any(|i| i == id) => Ok(assets.join(id).join(NORM_STATS)),
-        Some(id) => Err(Error::Config(format!(
-            "asset `{id}` has no {NORM_STATS} under {}; available assets: {ids:?}",
-            assets.display()
-        ))),
+        Some(id) => Err(Error::Config(format!("asset `{id}` has no {NORM_STATS} under {}; available assets: {ids:?}", assets.display()))),
         None if ids.len() == 1 => Ok(assets.join(&ids[0]).join(NORM_STATS)),
-        None if ids.is_empty() => Err(Error::Checkpoint {
-            path: assets,
-            message: format!("no `<asset_id>/{NORM_STATS}`"),
-        }),
-        None => Err(Error::Config(format!(
-            "{} has several assets; set the asset id to one of {ids:?}",
-            assets.display()
-        ))),
+        None if ids.is_empty() => Err(Error::Checkpoint { path: assets, message: format!("no `<asset_id>/{NORM_STATS}`") }),
+        None => Err(Error::Config(format!("{} has several assets; set the asset id to one of {ids:?}", assets.display()))),
     }
 }
 

@@ -49,11 +49,7 @@ pub struct TorchArchive {
 
 impl std::fmt::Debug for TorchArchive {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TorchArchive")
-            .field("path", &self.path)
-            .field("tensors", &self.tensors.len())
-            .field("skipped", &self.skipped)
-            .finish()
+        f.debug_struct("TorchArchive").field("path", &self.path).field("tensors", &self.tensors.len()).field("skipped", &self.skipped).finish()
     }
 }
 
@@ -62,20 +58,11 @@ impl TorchArchive {
     /// pickle cannot be read → [`Error::Checkpoint`] naming it.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let err = |message: String| Error::Checkpoint {
-            path: path.clone(),
-            message,
-        };
-        let file = std::fs::File::open(&path).map_err(|source| Error::Io {
-            path: path.clone(),
-            source,
-        })?;
+        let err = |message: String| Error::Checkpoint { path: path.clone(), message };
+        let file = std::fs::File::open(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
         // SAFETY: mapped read-only; the file must not be modified while the archive is open
         // (the same contract as every mmapped checkpoint loader).
-        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io {
-            path: path.clone(),
-            source,
-        })?;
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io { path: path.clone(), source })?;
         let mut zip = zip::ZipArchive::new(std::io::Cursor::new(&mmap[..])).map_err(|e| {
             err(format!(
                 "not a readable PyTorch zip archive (torch.save format of torch >= 1.6; \
@@ -84,90 +71,51 @@ impl TorchArchive {
         })?;
         let mut entries = HashMap::with_capacity(zip.len());
         for i in 0..zip.len() {
-            let f = zip
-                .by_index(i)
-                .map_err(|e| err(format!("corrupt zip entry #{i}: {e}")))?;
-            let name = f
-                .name()
-                .map_err(|e| err(format!("zip entry #{i}: {e}")))?
-                .into_owned();
+            let f = zip.by_index(i).map_err(|e| err(format!("corrupt zip entry #{i}: {e}")))?;
+            let name = f.name().map_err(|e| err(format!("zip entry #{i}: {e}")))?.into_owned();
             if f.compression() != zip::CompressionMethod::Stored {
-                return Err(err(format!(
-                    "zip entry `{name}` is compressed ({:?}); torch.save writes stored entries",
-                    f.compression()
-                )));
+                return Err(err(format!("zip entry `{name}` is compressed ({:?}); torch.save writes stored entries", f.compression())));
             }
-            let start = f
-                .data_start()
-                .ok_or_else(|| err(format!("zip entry `{name}`: no data offset")))?;
+            let start = f.data_start().ok_or_else(|| err(format!("zip entry `{name}`: no data offset")))?;
             let (start, size) = (start as usize, f.size() as usize);
             if start.checked_add(size).is_none_or(|end| end > mmap.len()) {
-                return Err(err(format!(
-                    "truncated archive: entry `{name}` needs bytes {start}..{} of {}",
-                    start.saturating_add(size),
-                    mmap.len()
-                )));
+                return Err(err(format!("truncated archive: entry `{name}` needs bytes {start}..{} of {}", start.saturating_add(size), mmap.len())));
             }
             entries.insert(name, Entry { start, size });
         }
         drop(zip);
 
-        let mut pickles: Vec<&String> =
-            entries.keys().filter(|n| n.ends_with("data.pkl")).collect();
+        let mut pickles: Vec<&String> = entries.keys().filter(|n| n.ends_with("data.pkl")).collect();
         pickles.sort();
         let pkl = match pickles.as_slice() {
             [one] => (*one).clone(),
-            [] => {
-                return Err(err(
-                    "no `data.pkl` in the archive: not a torch.save file".into()
-                ))
-            }
+            [] => return Err(err("no `data.pkl` in the archive: not a torch.save file".into())),
             many => return Err(err(format!("several pickles in the archive: {many:?}"))),
         };
         let archive_dir = pkl.strip_suffix("data.pkl").unwrap_or_default().to_string();
         if let Some(e) = entries.get(&format!("{archive_dir}byteorder")) {
             let order = &mmap[e.start..e.start + e.size];
             if order != b"little" {
-                return Err(err(format!(
-                    "byte order `{}` is not supported (little-endian only)",
-                    String::from_utf8_lossy(order)
-                )));
+                return Err(err(format!("byte order `{}` is not supported (little-endian only)", String::from_utf8_lossy(order))));
             }
         }
         let e = entries[&pkl];
         let mut reader = std::io::Cursor::new(&mmap[e.start..e.start + e.size]);
         let mut stack = Stack::empty();
-        stack
-            .read_loop(&mut reader)
-            .map_err(|e| err(format!("cannot unpickle `{pkl}`: {e}")))?;
-        let root = stack
-            .finalize()
-            .map_err(|e| err(format!("cannot unpickle `{pkl}`: {e}")))?;
+        stack.read_loop(&mut reader).map_err(|e| err(format!("cannot unpickle `{pkl}`: {e}")))?;
+        let root = stack.finalize().map_err(|e| err(format!("cannot unpickle `{pkl}`: {e}")))?;
 
         // candle's tensor records name their storage `<dir>/<key>` with dir = `<archive>/data`.
         let data_dir = PathBuf::from(format!("{archive_dir}data"));
-        let mut walker = Walker {
-            data_dir: &data_dir,
-            tensors: BTreeMap::new(),
-            skipped: BTreeMap::new(),
-            duplicate: None,
-        };
+        let mut walker = Walker { data_dir: &data_dir, tensors: BTreeMap::new(), skipped: BTreeMap::new(), duplicate: None };
         walker.walk(root, String::new());
         if let Some(name) = walker.duplicate {
-            return Err(err(format!(
-                "tensor name `{name}` occurs twice after flattening"
-            )));
+            return Err(err(format!("tensor name `{name}` occurs twice after flattening")));
         }
         for (name, why) in &walker.skipped {
             tracing::warn!(file = %path.display(), tensor = %name, %why, "skipping tensor");
         }
-        Ok(Self {
-            path,
-            mmap,
-            entries,
-            tensors: walker.tensors,
-            skipped: walker.skipped,
-        })
+        Ok(Self { path, mmap, entries, tensors: walker.tensors, skipped: walker.skipped })
     }
 
     /// The archive's path.
@@ -192,37 +140,17 @@ impl TorchArchive {
 
     /// Whether any tensor name starts with `prefix`.
     pub fn has_prefix(&self, prefix: &str) -> bool {
-        self.tensors
-            .range(prefix.to_string()..)
-            .next()
-            .is_some_and(|(k, _)| k.starts_with(prefix))
+        self.tensors.range(prefix.to_string()..).next().is_some_and(|(k, _)| k.starts_with(prefix))
     }
 
     /// Read one tensor onto `device`, in its stored dtype.
     pub fn get(&self, name: &str, device: &Device) -> Result<Tensor> {
-        let info = self
-            .tensors
-            .get(name)
-            .ok_or_else(|| match self.skipped.get(name) {
-                Some(why) => Error::Checkpoint {
-                    path: self.path.clone(),
-                    message: format!("tensor `{name}` cannot be read: {why}"),
-                },
-                None => Error::MissingTensor {
-                    name: name.to_string(),
-                    expected: vec![],
-                },
-            })?;
-        let err = |message: String| Error::Checkpoint {
-            path: self.path.clone(),
-            message: format!("tensor `{name}`: {message}"),
-        };
-        let entry = self.entries.get(&info.storage).ok_or_else(|| {
-            err(format!(
-                "storage `{}` is missing from the archive",
-                info.storage
-            ))
+        let info = self.tensors.get(name).ok_or_else(|| match self.skipped.get(name) {
+            Some(why) => Error::Checkpoint { path: self.path.clone(), message: format!("tensor `{name}` cannot be read: {why}") },
+            None => Error::MissingTensor { name: name.to_string(), expected: vec![] },
         })?;
+        let err = |message: String| Error::Checkpoint { path: self.path.clone(), message: format!("tensor `{name}`: {message}") };
+        let entry = self.entries.get(&info.storage).ok_or_else(|| err(format!("storage `{}` is missing from the archive", info.storage)))?;
         let storage = &self.mmap[entry.start..entry.start + entry.size];
         let esz = info.dtype.size_in_bytes();
         let numel: usize = info.shape.iter().product();
@@ -230,41 +158,20 @@ impl TorchArchive {
             return Ok(Tensor::zeros(info.shape.as_slice(), info.dtype, device)?);
         }
         // Last element's offset, in elements, must lie inside the storage.
-        let last = info.storage_offset
-            + info
-                .shape
-                .iter()
-                .zip(&info.strides)
-                .map(|(d, s)| (d - 1) * s)
-                .sum::<usize>();
+        let last = info.storage_offset + info.shape.iter().zip(&info.strides).map(|(d, s)| (d - 1) * s).sum::<usize>();
         if (last + 1) * esz > storage.len() {
-            return Err(err(format!(
-                "needs {} bytes of storage `{}`, which has {}",
-                (last + 1) * esz,
-                info.storage,
-                storage.len()
-            )));
+            return Err(err(format!("needs {} bytes of storage `{}`, which has {}", (last + 1) * esz, info.storage, storage.len())));
         }
         let start = info.storage_offset * esz;
         if is_row_major(&info.shape, &info.strides) {
             let bytes = &storage[start..start + numel * esz];
-            return Ok(Tensor::from_raw_buffer(
-                bytes,
-                info.dtype,
-                &info.shape,
-                device,
-            )?);
+            return Ok(Tensor::from_raw_buffer(bytes, info.dtype, &info.shape, device)?);
         }
         // Strided view (transpose, column, ...): gather element by element.
         let mut out = Vec::with_capacity(numel * esz);
         let mut index = vec![0usize; info.shape.len()];
         for _ in 0..numel {
-            let off: usize = info.storage_offset
-                + index
-                    .iter()
-                    .zip(&info.strides)
-                    .map(|(i, s)| i * s)
-                    .sum::<usize>();
+            let off: usize = info.storage_offset + index.iter().zip(&info.strides).map(|(i, s)| i * s).sum::<usize>();
             out.extend_from_slice(&storage[off * esz..(off + 1) * esz]);
             for d in (0..index.len()).rev() {
                 index[d] += 1;
@@ -274,24 +181,12 @@ impl TorchArchive {
                 index[d] = 0;
             }
         }
-        Ok(Tensor::from_raw_buffer(
-            &out,
-            info.dtype,
-            &info.shape,
-            device,
-        )?)
+        Ok(Tensor::from_raw_buffer(&out, info.dtype, &info.shape, device)?)
     }
 
     /// Read every tensor whose name satisfies `keep`.
-    pub fn load_where(
-        &self,
-        device: &Device,
-        mut keep: impl FnMut(&str) -> bool,
-    ) -> Result<HashMap<String, Tensor>> {
-        self.keys()
-            .filter(|k| keep(k))
-            .map(|k| Ok((k.to_string(), self.get(k, device)?)))
-            .collect()
+    pub fn load_where(&self, device: &Device, mut keep: impl FnMut(&str) -> bool) -> Result<HashMap<String, Tensor>> {
+        self.keys().filter(|k| keep(k)).map(|k| Ok((k.to_string(), self.get(k, device)?))).collect()
     }
 
     /// Read every tensor.
@@ -301,10 +196,7 @@ impl TorchArchive {
 
     /// The distinct first components of the tensor names (for messages).
     fn top_level(&self) -> Vec<String> {
-        let mut tops: Vec<String> = self
-            .keys()
-            .map(|k| k.split('.').next().unwrap_or(k).to_string())
-            .collect();
+        let mut tops: Vec<String> = self.keys().map(|k| k.split('.').next().unwrap_or(k).to_string()).collect();
         tops.dedup();
         tops
     }
@@ -339,18 +231,12 @@ impl Walker<'_> {
                         Object::Long(i) => i.to_string(),
                         _ => continue,
                     };
-                    let full = if name.is_empty() {
-                        key
-                    } else {
-                        format!("{name}.{key}")
-                    };
+                    let full = if name.is_empty() { key } else { format!("{name}.{key}") };
                     self.walk(value, full);
                 }
             }
             // A dict rebuilt with a non-dict state: the items are still in the dict.
-            Object::Build { callable, .. } if matches!(*callable, Object::Dict(_)) => {
-                self.walk(*callable, name)
-            }
+            Object::Build { callable, .. } if matches!(*callable, Object::Dict(_)) => self.walk(*callable, name),
             // Only reduce records can be tensors; everything else (ints, strings, lists, the
             // `_metadata` version dicts' leaves) is not a tensor and is ignored.
             obj @ Object::Reduce { .. } if !name.is_empty() => {
@@ -372,11 +258,7 @@ impl Walker<'_> {
                     Ok(None) => {}
                     Err(e) => {
                         let why = e.to_string();
-                        let why = if why.chars().count() > 200 {
-                            why.chars().take(200).chain(['…']).collect()
-                        } else {
-                            why
-                        };
+                        let why = if why.chars().count() > 200 { why.chars().take(200).chain(['…']).collect() } else { why };
                         self.skipped.insert(name, why);
                     }
                 }
@@ -439,10 +321,7 @@ impl TorchArchive {
 /// `root = Some("model")` only the tensors under the top-level `model` entry, named relative to
 /// it (CogACT: `llm_backbone.llm.model.layers.0...`, `projector.0.weight`, ...). CPU tensors in
 /// their stored dtypes.
-pub fn read_nested_state_dict(
-    path: impl AsRef<Path>,
-    root: Option<&str>,
-) -> Result<HashMap<String, Tensor>> {
+pub fn read_nested_state_dict(path: impl AsRef<Path>, root: Option<&str>) -> Result<HashMap<String, Tensor>> {
     let archive = TorchArchive::open(path.as_ref())?;
     let Some(root) = root else {
         return archive.load_all(&Device::Cpu);
@@ -451,17 +330,11 @@ pub fn read_nested_state_dict(
     if !archive.has_prefix(&prefix) {
         return Err(Error::Checkpoint {
             path: path.as_ref().to_path_buf(),
-            message: format!(
-                "no tensors under `{root}`; top-level entries with tensors: {:?}",
-                archive.top_level()
-            ),
+            message: format!("no tensors under `{root}`; top-level entries with tensors: {:?}", archive.top_level()),
         });
     }
     let all = archive.load_where(&Device::Cpu, |k| k.starts_with(&prefix))?;
-    Ok(all
-        .into_iter()
-        .map(|(k, v)| (k[prefix.len()..].to_string(), v))
-        .collect())
+    Ok(all.into_iter().map(|(k, v)| (k[prefix.len()..].to_string(), v)).collect())
 }
 
 /// A flat state dict from a `.pt` (torch zip-pickle) or `.safetensors` file, with a leading
@@ -476,22 +349,14 @@ pub fn load_state_dict(path: impl AsRef<Path>) -> Result<HashMap<String, Tensor>
         TorchArchive::open(path)?.load_all(&Device::Cpu)?
     };
     if tensors.is_empty() {
-        return Err(Error::Checkpoint {
-            path: path.to_path_buf(),
-            message: "contains no tensors (not a state dict?)".into(),
-        });
+        return Err(Error::Checkpoint { path: path.to_path_buf(), message: "contains no tensors (not a state dict?)".into() });
     }
-    strip_prefix(tensors, "module.").map_err(|name| Error::Checkpoint {
-        path: path.to_path_buf(),
-        message: format!("both `module.{name}` and `{name}` present"),
-    })
+    strip_prefix(tensors, "module.")
+        .map_err(|name| Error::Checkpoint { path: path.to_path_buf(), message: format!("both `module.{name}` and `{name}` present") })
 }
 
 /// Remove `prefix` from every key that starts with it; `Err(name)` when that makes two keys equal.
-pub fn strip_prefix(
-    tensors: HashMap<String, Tensor>,
-    prefix: &str,
-) -> std::result::Result<HashMap<String, Tensor>, String> {
+pub fn strip_prefix(tensors: HashMap<String, Tensor>, prefix: &str) -> std::result::Result<HashMap<String, Tensor>, String> {
     let mut out = HashMap::with_capacity(tensors.len());
     for (k, v) in tensors {
         let k = k.strip_prefix(prefix).map(str::to_string).unwrap_or(k);
@@ -517,10 +382,7 @@ pub fn find_oft_head(dir: impl AsRef<Path>, stem: &str) -> Result<HeadFile> {
     let dir = dir.as_ref();
     let start = format!("{stem}--");
     let mut found: Vec<(u64, bool, PathBuf)> = Vec::new();
-    let read = std::fs::read_dir(dir).map_err(|source| Error::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
+    let read = std::fs::read_dir(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
     for entry in read.filter_map(|e| e.ok()) {
         let name = entry.file_name().to_string_lossy().into_owned();
         let Some(rest) = name.strip_prefix(&start) else {
@@ -539,10 +401,7 @@ pub fn find_oft_head(dir: impl AsRef<Path>, stem: &str) -> Result<HeadFile> {
     }
     found.sort();
     let Some((step, _, path)) = found.last().cloned() else {
-        return Err(Error::Checkpoint {
-            path: dir.to_path_buf(),
-            message: format!("no `{stem}--<step>_checkpoint.pt` (or `.safetensors`) file"),
-        });
+        return Err(Error::Checkpoint { path: dir.to_path_buf(), message: format!("no `{stem}--<step>_checkpoint.pt` (or `.safetensors`) file") });
     };
     let mut steps: Vec<u64> = found.iter().map(|f| f.0).collect();
     steps.dedup();
@@ -562,30 +421,17 @@ pub fn find_oft_head(dir: impl AsRef<Path>, stem: &str) -> Result<HeadFile> {
 /// [`Error::Checkpoint`] listing what was found.
 pub fn find_single_file(dir: impl AsRef<Path>, ext: &str) -> Result<PathBuf> {
     let dir = dir.as_ref();
-    let read = std::fs::read_dir(dir).map_err(|source| Error::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
-    let mut found: Vec<PathBuf> = read
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == ext))
-        .collect();
+    let read = std::fs::read_dir(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
+    let mut found: Vec<PathBuf> = read.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file() && p.extension().is_some_and(|e| e == ext)).collect();
     found.sort();
     match found.len() {
         1 => Ok(found.remove(0)),
-        0 => Err(Error::Checkpoint {
-            path: dir.to_path_buf(),
-            message: format!("no `*.{ext}` file"),
-        }),
+        0 => Err(Error::Checkpoint { path: dir.to_path_buf(), message: format!("no `*.{ext}` file") }),
         _ => Err(Error::Checkpoint {
             path: dir.to_path_buf(),
             message: format!(
                 "several `*.{ext}` files, expected exactly one: {:?}",
-                found
-                    .iter()
-                    .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
-                    .collect::<Vec<_>>()
+                found.iter().filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned())).collect::<Vec<_>>()
             ),
         }),
     }

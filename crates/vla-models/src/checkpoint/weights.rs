@@ -54,11 +54,7 @@ struct Reader {
 
 impl std::fmt::Debug for Weights {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Weights")
-            .field("dir", &self.dir)
-            .field("files", &self.files)
-            .field("tensors", &self.reader.tensors.len())
-            .finish()
+        f.debug_struct("Weights").field("dir", &self.dir).field("files", &self.files).field("tensors", &self.reader.tensors.len()).finish()
     }
 }
 
@@ -76,10 +72,7 @@ impl Weights {
             return Self::from_index(&index);
         }
         let shards: Vec<String> = std::fs::read_dir(dir)
-            .map_err(|source| Error::Io {
-                path: dir.to_path_buf(),
-                source,
-            })?
+            .map_err(|source| Error::Io { path: dir.to_path_buf(), source })?
             .filter_map(|e| e.ok())
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .filter(|n| n.ends_with(".safetensors"))
@@ -89,10 +82,7 @@ impl Weights {
         } else {
             format!("no {SINGLE_FILE} and no {INDEX_FILE} (found safetensors files {shards:?} but no index naming them)")
         };
-        Err(Error::Checkpoint {
-            path: dir.to_path_buf(),
-            message,
-        })
+        Err(Error::Checkpoint { path: dir.to_path_buf(), message })
     }
 
     /// Open the shards named by an index file; every named shard must exist, and every tensor
@@ -100,18 +90,12 @@ impl Weights {
     pub fn from_index(index_path: impl AsRef<Path>) -> Result<Self> {
         let index_path = index_path.as_ref();
         let dir = index_path.parent().unwrap_or(Path::new(".")).to_path_buf();
-        let text = std::fs::read_to_string(index_path).map_err(|source| Error::Io {
-            path: index_path.to_path_buf(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(index_path).map_err(|source| Error::Io { path: index_path.to_path_buf(), source })?;
         #[derive(serde::Deserialize)]
         struct Index {
             weight_map: BTreeMap<String, String>,
         }
-        let index: Index = serde_json::from_str(&text).map_err(|source| Error::Json {
-            path: index_path.to_path_buf(),
-            source,
-        })?;
+        let index: Index = serde_json::from_str(&text).map_err(|source| Error::Json { path: index_path.to_path_buf(), source })?;
         let mut names: Vec<&String> = index.weight_map.values().collect();
         names.sort();
         names.dedup();
@@ -119,27 +103,17 @@ impl Weights {
         for name in &names {
             let path = dir.join(name);
             if !path.is_file() {
-                return Err(Error::Checkpoint {
-                    path,
-                    message: format!("shard named by {} is missing", index_path.display()),
-                });
+                return Err(Error::Checkpoint { path, message: format!("shard named by {} is missing", index_path.display()) });
             }
             files.push(path);
         }
         let weights = Self::from_files(&dir, files)?;
         for (tensor, shard) in &index.weight_map {
-            let in_shard = weights
-                .reader
-                .tensors
-                .get(tensor)
-                .map(|m| weights.files[m.file].file_name() == Some(std::ffi::OsStr::new(shard)));
+            let in_shard = weights.reader.tensors.get(tensor).map(|m| weights.files[m.file].file_name() == Some(std::ffi::OsStr::new(shard)));
             if in_shard != Some(true) {
                 return Err(Error::Checkpoint {
                     path: dir.join(shard),
-                    message: format!(
-                        "{} maps tensor `{tensor}` to this shard, which does not contain it",
-                        index_path.display()
-                    ),
+                    message: format!("{} maps tensor `{tensor}` to this shard, which does not contain it", index_path.display()),
                 });
             }
         }
@@ -153,30 +127,12 @@ impl Weights {
         for (i, file) in files.iter().enumerate() {
             handles.push(File::open(file).map_err(|source| Error::Io { path: file.clone(), source })?);
             for (name, (dtype, shape, offset)) in read_header(file)? {
-                if let Some(prev) = tensors.insert(
-                    name.clone(),
-                    TensorMeta {
-                        dtype,
-                        shape,
-                        file: i,
-                        offset,
-                    },
-                ) {
-                    return Err(Error::Checkpoint {
-                        path: file.clone(),
-                        message: format!(
-                            "tensor `{name}` is also in {}",
-                            files[prev.file].display()
-                        ),
-                    });
+                if let Some(prev) = tensors.insert(name.clone(), TensorMeta { dtype, shape, file: i, offset }) {
+                    return Err(Error::Checkpoint { path: file.clone(), message: format!("tensor `{name}` is also in {}", files[prev.file].display()) });
                 }
             }
         }
-        Ok(Self {
-            dir: dir.as_ref().to_path_buf(),
-            files,
-            reader: Reader { handles: Arc::new(handles), tensors: Arc::new(tensors) },
-        })
+        Ok(Self { dir: dir.as_ref().to_path_buf(), files, reader: Reader { handles: Arc::new(handles), tensors: Arc::new(tensors) } })
     }
 
     /// The checkpoint directory.
@@ -212,18 +168,12 @@ impl Weights {
     /// Whether any tensor name starts with `prefix` (layout detection, e.g.
     /// `model.paligemma_with_expert.` for a LeRobot π0 checkpoint).
     pub fn has_prefix(&self, prefix: &str) -> bool {
-        self.reader.tensors
-            .range(prefix.to_string()..)
-            .next()
-            .is_some_and(|(k, _)| k.starts_with(prefix))
+        self.reader.tensors.range(prefix.to_string()..).next().is_some_and(|(k, _)| k.starts_with(prefix))
     }
 
     /// The names starting with `prefix`, sorted.
     pub fn keys_with_prefix<'a>(&'a self, prefix: &'a str) -> impl Iterator<Item = &'a str> + 'a {
-        self.reader.tensors
-            .range(prefix.to_string()..)
-            .map(|(k, _)| k.as_str())
-            .take_while(move |k| k.starts_with(prefix))
+        self.reader.tensors.range(prefix.to_string()..).map(|(k, _)| k.as_str()).take_while(move |k| k.starts_with(prefix))
     }
 
     /// The first of `names` that exists (tied weights stored under either name).
@@ -249,23 +199,10 @@ impl Weights {
     /// Load a tensor, checking its shape against `expected` before reading data: missing →
     /// [`Error::MissingTensor`], other shape → [`Error::ShapeMismatch`]. Converted to `dtype`,
     /// placed on `device`.
-    pub fn get(
-        &self,
-        name: &str,
-        expected: &[usize],
-        dtype: DType,
-        device: &Device,
-    ) -> Result<Tensor> {
-        let meta = self.reader.tensors.get(name).ok_or_else(|| Error::MissingTensor {
-            name: name.to_string(),
-            expected: expected.to_vec(),
-        })?;
+    pub fn get(&self, name: &str, expected: &[usize], dtype: DType, device: &Device) -> Result<Tensor> {
+        let meta = self.reader.tensors.get(name).ok_or_else(|| Error::MissingTensor { name: name.to_string(), expected: expected.to_vec() })?;
         if meta.shape != expected {
-            return Err(Error::ShapeMismatch {
-                name: name.to_string(),
-                expected: expected.to_vec(),
-                found: meta.shape.clone(),
-            });
+            return Err(Error::ShapeMismatch { name: name.to_string(), expected: expected.to_vec(), found: meta.shape.clone() });
         }
         self.get_unchecked(name, dtype, device)
     }
@@ -277,28 +214,21 @@ impl Weights {
 
     /// Load every tensor (small checkpoints, tests).
     pub fn load_all(&self, dtype: DType, device: &Device) -> Result<HashMap<String, Tensor>> {
-        self.keys()
-            .map(|k| Ok((k.to_string(), self.get_unchecked(k, dtype, device)?)))
-            .collect()
+        self.keys().map(|k| Ok((k.to_string(), self.get_unchecked(k, dtype, device)?))).collect()
     }
 
     /// Load every tensor in its stored dtype.
     pub fn load_all_stored(&self, device: &Device) -> Result<HashMap<String, Tensor>> {
-        self.keys()
-            .map(|k| Ok((k.to_string(), self.load_stored(k, device)?)))
-            .collect()
+        self.keys().map(|k| Ok((k.to_string(), self.load_stored(k, device)?))).collect()
     }
 
     /// Load a tensor in its stored dtype.
     pub fn load_stored(&self, name: &str, device: &Device) -> Result<Tensor> {
-        let meta = self.reader.tensors.get(name).ok_or_else(|| Error::MissingTensor {
-            name: name.to_string(),
-            expected: vec![],
-        })?;
-        let t = self.reader.read(name, None).map_err(|e| Error::Checkpoint {
-            path: self.files[meta.file].clone(),
-            message: format!("reading tensor `{name}`: {e}"),
-        })?;
+        let meta = self.reader.tensors.get(name).ok_or_else(|| Error::MissingTensor { name: name.to_string(), expected: vec![] })?;
+        let t = self
+            .reader
+            .read(name, None)
+            .map_err(|e| Error::Checkpoint { path: self.files[meta.file].clone(), message: format!("reading tensor `{name}`: {e}") })?;
         Ok(t.to_device(device)?)
     }
 
@@ -468,18 +398,11 @@ pub fn get_checked(vb: &VarBuilder, shape: impl Into<Shape>, name: &str) -> Resu
         p => format!("{p}.{name}"),
     };
     if !vb.contains_tensor(name) {
-        return Err(Error::MissingTensor {
-            name: full,
-            expected: shape.dims().to_vec(),
-        });
+        return Err(Error::MissingTensor { name: full, expected: shape.dims().to_vec() });
     }
     let t = vb.get_unchecked_dtype(name, vb.dtype())?;
     if t.shape() != &shape {
-        return Err(Error::ShapeMismatch {
-            name: full,
-            expected: shape.dims().to_vec(),
-            found: t.dims().to_vec(),
-        });
+        return Err(Error::ShapeMismatch { name: full, expected: shape.dims().to_vec(), found: t.dims().to_vec() });
     }
     Ok(t)
 }
@@ -501,36 +424,23 @@ type Header = Vec<(String, (String, Vec<usize>, u64))>;
 /// Parse and check a safetensors header against the file size: every tensor's byte range must
 /// match its dtype × shape and lie inside the data section.
 fn read_header(path: &Path) -> Result<Header> {
-    let err = |message: String| Error::Checkpoint {
-        path: path.to_path_buf(),
-        message,
-    };
-    let io = |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let err = |message: String| Error::Checkpoint { path: path.to_path_buf(), message };
+    let io = |source| Error::Io { path: path.to_path_buf(), source };
     let mut file = std::fs::File::open(path).map_err(io)?;
     let file_len = file.metadata().map_err(io)?.len();
     if file_len < 8 {
-        return Err(err(format!(
-            "not a safetensors file: {file_len} bytes, shorter than the 8-byte header length"
-        )));
+        return Err(err(format!("not a safetensors file: {file_len} bytes, shorter than the 8-byte header length")));
     }
     let mut len_bytes = [0u8; 8];
     file.read_exact(&mut len_bytes).map_err(io)?;
     let header_len = u64::from_le_bytes(len_bytes);
     if header_len > file_len - 8 || header_len > 100 * 1024 * 1024 {
-        return Err(err(format!(
-            "corrupt or truncated safetensors file: header length {header_len} but the file has {file_len} bytes"
-        )));
+        return Err(err(format!("corrupt or truncated safetensors file: header length {header_len} but the file has {file_len} bytes")));
     }
     let mut header = vec![0u8; header_len as usize];
     file.read_exact(&mut header).map_err(io)?;
-    let value: serde_json::Value = serde_json::from_slice(&header)
-        .map_err(|e| err(format!("corrupt safetensors header: {e}")))?;
-    let entries = value
-        .as_object()
-        .ok_or_else(|| err("corrupt safetensors header: not a JSON object".into()))?;
+    let value: serde_json::Value = serde_json::from_slice(&header).map_err(|e| err(format!("corrupt safetensors header: {e}")))?;
+    let entries = value.as_object().ok_or_else(|| err("corrupt safetensors header: not a JSON object".into()))?;
     let data_len = file_len - 8 - header_len;
     #[derive(serde::Deserialize)]
     struct Entry {
@@ -543,22 +453,15 @@ fn read_header(path: &Path) -> Result<Header> {
         if name == "__metadata__" {
             continue;
         }
-        let e: Entry = serde_json::from_value(entry.clone())
-            .map_err(|e| err(format!("corrupt safetensors header entry `{name}`: {e}")))?;
-        let size = dtype_size(&e.dtype)
-            .ok_or_else(|| err(format!("tensor `{name}`: unknown dtype `{}`", e.dtype)))?;
+        let e: Entry = serde_json::from_value(entry.clone()).map_err(|e| err(format!("corrupt safetensors header entry `{name}`: {e}")))?;
+        let size = dtype_size(&e.dtype).ok_or_else(|| err(format!("tensor `{name}`: unknown dtype `{}`", e.dtype)))?;
         let (begin, end) = e.data_offsets;
         let want = e.shape.iter().product::<usize>() as u64 * size as u64;
         if end < begin || end - begin != want {
-            return Err(err(format!(
-                "corrupt safetensors header: tensor `{name}` ({} {:?}) needs {want} bytes but spans {begin}..{end}",
-                e.dtype, e.shape
-            )));
+            return Err(err(format!("corrupt safetensors header: tensor `{name}` ({} {:?}) needs {want} bytes but spans {begin}..{end}", e.dtype, e.shape)));
         }
         if end > data_len {
-            return Err(err(format!(
-                "truncated safetensors file: tensor `{name}` ends at data byte {end} but the data section has {data_len} bytes"
-            )));
+            return Err(err(format!("truncated safetensors file: tensor `{name}` ends at data byte {end} but the data section has {data_len} bytes")));
         }
         out.push((name.clone(), (e.dtype, e.shape, 8 + header_len + begin)));
     }

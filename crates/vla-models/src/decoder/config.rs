@@ -76,17 +76,13 @@ impl DecoderConfig {
             "llama" => Ok(Arch::Llama),
             "qwen2" => Ok(Arch::Qwen2),
             "gemma" => Ok(Arch::Gemma),
-            other => Err(Error::Config(format!(
-                "model_type `{other}` is not a supported decoder (llama, qwen2, gemma)"
-            ))),
+            other => Err(Error::Config(format!("model_type `{other}` is not a supported decoder (llama, qwen2, gemma)"))),
         }
     }
 
     /// RoPE base; 10000 (the Llama default) when the config names none.
     pub fn rope_theta(&self) -> f64 {
-        self.rope_theta
-            .or_else(|| self.rope_parameters.as_ref().and_then(|r| r.rope_theta))
-            .unwrap_or(10_000.0)
+        self.rope_theta.or_else(|| self.rope_parameters.as_ref().and_then(|r| r.rope_theta)).unwrap_or(10_000.0)
     }
 
     pub fn head_dim(&self) -> usize {
@@ -129,16 +125,14 @@ impl DecoderConfig {
         self.activation()?;
         let (h, kv) = (self.num_attention_heads, self.num_kv_heads());
         if h == 0 || kv == 0 || h % kv != 0 {
-            return Err(Error::Config(format!(
-                "num_attention_heads {h} must be a positive multiple of num_key_value_heads {kv}"
-            )));
+            return Err(Error::Config(format!("num_attention_heads {h} must be a positive multiple of num_key_value_heads {kv}")));
         }
         if let Some(t) = self.rope_parameters.as_ref().and_then(|r| r.rope_type.as_deref()) {
             if t != "default" {
                 return Err(Error::Config(format!("rope_type `{t}` is not supported (only default)")));
             }
         }
-        if self.head_dim() % 2 != 0 {
+        if !self.head_dim().is_multiple_of(2) {
             return Err(Error::Config(format!("head_dim {} must be even for RoPE", self.head_dim())));
         }
         Ok(())

@@ -1,9 +1,9 @@
 //! The building blocks of one decoder layer, on HF tensor names.
 
-use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::VarBuilder;
 use crate::checkpoint::get_checked;
 use crate::nn::Linear;
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::VarBuilder;
 
 use crate::nn::linear_b;
 
@@ -51,10 +51,7 @@ pub struct Rotary {
 
 impl Rotary {
     pub fn new(head_dim: usize, theta: f64) -> Self {
-        let inv_freq = (0..head_dim)
-            .step_by(2)
-            .map(|i| (1.0 / theta.powf(i as f64 / head_dim as f64)) as f32)
-            .collect();
+        let inv_freq = (0..head_dim).step_by(2).map(|i| (1.0 / theta.powf(i as f64 / head_dim as f64)) as f32).collect();
         Self { inv_freq }
     }
 

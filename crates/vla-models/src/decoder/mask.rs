@@ -62,12 +62,11 @@ impl AttentionMask {
         match &self.kind {
             MaskKind::Causal => Ok(j as u32),
             MaskKind::Bidirectional => Ok(0),
-            MaskKind::Blocks(ids) => ids.get(b).and_then(|r| r.get(j)).copied().ok_or_else(|| {
-                Error::InvalidInput {
-                    field: "mask.block_ids".into(),
-                    message: format!("sample {b} has no block id for position {j}"),
-                }
-            }),
+            MaskKind::Blocks(ids) => ids
+                .get(b)
+                .and_then(|r| r.get(j))
+                .copied()
+                .ok_or_else(|| Error::InvalidInput { field: "mask.block_ids".into(), message: format!("sample {b} has no block id for position {j}") }),
         }
     }
 
@@ -168,9 +167,7 @@ impl KvCache {
 
     pub fn set(&mut self, layer: usize, kv: (Tensor, Tensor)) -> Result<()> {
         let n = self.layers.len();
-        let slot = self.layers.get_mut(layer).ok_or_else(|| {
-            Error::Config(format!("KV cache has {n} layers, layer {layer} requested"))
-        })?;
+        let slot = self.layers.get_mut(layer).ok_or_else(|| Error::Config(format!("KV cache has {n} layers, layer {layer} requested")))?;
         *slot = Some(kv);
         Ok(())
     }

@@ -1,6 +1,7 @@
 //! One generic decoder for Llama-2, Qwen2 and Gemma (chosen by `config.json`), over input
-//! embeddings, with every mask kind, a KV cache, and the UaOR adapter ([`uaor`](self::uaor))
-//! on every layer. With UaOR idle the loop is the plain forward: no projection, no copy.
+//! embeddings, with every mask kind, a KV cache, and the UaOR adapter on every layer (its
+//! lens, controller consultation and blend live in `uaor.rs`). With UaOR idle the loop is the
+//! plain forward: no projection, no copy.
 
 mod config;
 mod layers;
@@ -15,10 +16,10 @@ use crate::checkpoint::get_checked;
 use crate::nn::{Embedding, Head};
 use ::uaor::Site;
 
+pub use self::uaor::{Uaor, UaorSample};
 pub use config::{Activation, Arch, DecoderConfig};
 pub use layers::{Attention, DecoderLayer, Mlp, RmsNorm, Rotary};
 pub use mask::{pad_batch, AttentionMask, KvCache, MaskKind};
-pub use self::uaor::{Uaor, UaorSample};
 
 use self::uaor::HeadSource;
 
@@ -134,9 +135,7 @@ impl Decoder {
             }
             false => None,
         };
-        let layers = (0..cfg.num_hidden_layers)
-            .map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}"))))
-            .collect::<Result<Vec<_>>>()?;
+        let layers = (0..cfg.num_hidden_layers).map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}")))).collect::<Result<Vec<_>>>()?;
         let norm = RmsNorm::new(d, cfg.rms_norm_eps, cfg.arch()?, vb.pp("norm"))?;
         let lm_head = match lm_head {
             LmHead::Tied => embed_tokens.as_ref().map(|e| Arc::new(e.head())),
@@ -187,9 +186,7 @@ impl Decoder {
 
     /// Token embeddings as the layers take them (Gemma: times √d, rounded to the dtype).
     pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
-        let embed = self.embed_tokens.as_ref().ok_or_else(|| {
-            Error::Config("this decoder has no embed_tokens".into())
-        })?;
+        let embed = self.embed_tokens.as_ref().ok_or_else(|| Error::Config("this decoder has no embed_tokens".into()))?;
         let x = embed.forward(ids)?;
         match self.cfg.arch()? {
             Arch::Gemma => {
@@ -230,16 +227,9 @@ impl Decoder {
             None => vec![(past as u32..(past + s) as u32).collect(); b],
         };
         let active = input.uaor.as_ref().is_some_and(|u| !u.controller.is_idle());
-        let real_rows = if active {
-            (0..b).map(|i| input.mask.real_rows(i, past, s, &self.device)).collect::<Result<_>>()?
-        } else {
-            Vec::new()
-        };
-        let ctx = LayerCtx {
-            rope: self.rotary.tables(&positions, self.dtype, &self.device)?,
-            mask: input.mask.to_tensor(b, past, s, &self.device)?,
-            real_rows,
-        };
+        let real_rows = if active { (0..b).map(|i| input.mask.real_rows(i, past, s, &self.device)).collect::<Result<_>>()? } else { Vec::new() };
+        let ctx =
+            LayerCtx { rope: self.rotary.tables(&positions, self.dtype, &self.device)?, mask: input.mask.to_tensor(b, past, s, &self.device)?, real_rows };
         let mut uaor = if active { input.uaor.take() } else { None };
         let mut x = input.embeds.clone();
         let mut collected = Vec::new();
@@ -262,14 +252,7 @@ impl Decoder {
 
     /// Layer `l` with its UaOR consultation: measure, decide, and recompute the layer when
     /// a `current_*` decision marks it.
-    fn layer_step(
-        &self,
-        l: usize,
-        x: &Tensor,
-        past: Option<&(Tensor, Tensor)>,
-        ctx: &LayerCtx,
-        uaor: Option<&mut Uaor>,
-    ) -> Result<(Tensor, (Tensor, Tensor))> {
+    fn layer_step(&self, l: usize, x: &Tensor, past: Option<&(Tensor, Tensor)>, ctx: &LayerCtx, uaor: Option<&mut Uaor>) -> Result<(Tensor, (Tensor, Tensor))> {
         let (out, kv) = self.layer_forward(l, x, past, ctx, uaor.as_deref())?;
         let recomputed = match uaor {
             Some(u) => self.consult(l, x, &out, past, ctx, u)?,
@@ -278,14 +261,7 @@ impl Decoder {
         Ok((recomputed.unwrap_or(out), kv))
     }
 
-    fn layer_forward(
-        &self,
-        l: usize,
-        x: &Tensor,
-        past: Option<&(Tensor, Tensor)>,
-        ctx: &LayerCtx,
-        uaor: Option<&Uaor>,
-    ) -> Result<(Tensor, (Tensor, Tensor))> {
+    fn layer_forward(&self, l: usize, x: &Tensor, past: Option<&(Tensor, Tensor)>, ctx: &LayerCtx, uaor: Option<&Uaor>) -> Result<(Tensor, (Tensor, Tensor))> {
         let layer = &self.layers[l];
         let h = layer.input_layernorm.forward(x)?;
         let (k, v) = layer.self_attn.keys_values(&h, &ctx.rope)?;

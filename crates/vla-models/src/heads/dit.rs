@@ -8,9 +8,9 @@
 
 use std::collections::BTreeSet;
 
+use crate::nn::Linear;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
-use crate::nn::Linear;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::get_checked;
@@ -121,10 +121,7 @@ impl DitConfig {
             return bad(format!("noise_schedule `{}` is not supported (squaredcos_cap_v2)", self.noise_schedule));
         }
         if self.num_heads == 0 || !self.hidden_size.is_multiple_of(self.num_heads) || self.depth == 0 {
-            return bad(format!(
-                "hidden_size {} / num_heads {} / depth {} do not form a DiT",
-                self.hidden_size, self.num_heads, self.depth
-            ));
+            return bad(format!("hidden_size {} / num_heads {} / depth {} do not form a DiT", self.hidden_size, self.num_heads, self.depth));
         }
         if self.diffusion_steps < 2 || self.in_channels == 0 || self.token_size == 0 || self.mlp_hidden() == 0 {
             return bad("diffusion_steps >= 2 and positive widths are required".into());
@@ -220,8 +217,7 @@ impl Dit {
                 vb.prefix()
             )));
         }
-        let uncondition =
-            (cfg.class_dropout_prob > 0.0).then(|| get_checked(&vb.pp("z_embedder"), (1, cfg.token_size), "uncondition")).transpose()?;
+        let uncondition = (cfg.class_dropout_prob > 0.0).then(|| get_checked(&vb.pp("z_embedder"), (1, cfg.token_size), "uncondition")).transpose()?;
         let half = FREQ_DIM / 2;
         // As torch: the f32 constant times f32 indices, divided, exponentiated in f32.
         let scale = -(MAX_PERIOD.ln() as f32);
@@ -285,8 +281,7 @@ impl Dit {
             message: "this action model has no unconditional vector: guidance must be <= 1".into(),
         })?;
         let unc = unc.unsqueeze(0)?.broadcast_as((b, 1, self.cfg.token_size))?.contiguous()?;
-        let out =
-            self.forward(&Tensor::cat(&[x, x], 0)?, &Tensor::full(t as f32, 2 * b, self.device())?, &Tensor::cat(&[cond, &unc], 0)?)?;
+        let out = self.forward(&Tensor::cat(&[x, x], 0)?, &Tensor::full(t as f32, 2 * b, self.device())?, &Tensor::cat(&[cond, &unc], 0)?)?;
         let (e_c, e_u) = (out.narrow(0, 0, b)?, out.narrow(0, b, b)?);
         Ok((&e_u + (e_c - &e_u)?.broadcast_mul(scales)?)?)
     }
@@ -348,10 +343,7 @@ impl SamplingConfig {
 
     pub fn validate(&self) -> Result<()> {
         if !self.guidance.is_finite() || self.guidance < 0.0 {
-            return Err(Error::InvalidInput {
-                field: "guidance".into(),
-                message: format!("must be finite and >= 0, got {}", self.guidance),
-            });
+            return Err(Error::InvalidInput { field: "guidance".into(), message: format!("must be finite and >= 0, got {}", self.guidance) });
         }
         if self.steps == 0 {
             return Err(Error::InvalidInput { field: "steps".into(), message: "must be at least 1".into() });
@@ -373,11 +365,7 @@ fn steps_error(n: usize, steps: usize, why: &str) -> Error {
 /// Upstream's `ddimN`: the first integer stride whose `range(0, n, stride)` has `steps` entries.
 pub fn ddim_timesteps(n: usize, steps: usize) -> Result<Vec<usize>> {
     if steps == 1 {
-        return if DDIM_SINGLE_STEP < n {
-            Ok(vec![DDIM_SINGLE_STEP])
-        } else {
-            Err(steps_error(n, steps, "upstream's single DDIM step is 50"))
-        };
+        return if DDIM_SINGLE_STEP < n { Ok(vec![DDIM_SINGLE_STEP]) } else { Err(steps_error(n, steps, "upstream's single DDIM step is 50")) };
     }
     (1..n)
         .find(|stride| n.div_ceil(*stride) == steps)

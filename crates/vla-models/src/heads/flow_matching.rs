@@ -3,9 +3,9 @@
 //! suffix of one state token and `horizon` noisy-action tokens (each fused with a sin/cos
 //! embedding of the flow time), integrated by Euler steps from t = 1 (noise) towards t = 0.
 
+use crate::nn::Linear;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
-use crate::nn::Linear;
 
 use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, KvCache, LmHead};
 use crate::nn::linear;
@@ -62,7 +62,7 @@ impl FlowMatchingExpert {
     /// `action_in_proj`, `action_time_mlp_{in,out}` and `action_out_proj` live.
     pub fn new(expert_cfg: &DecoderConfig, cfg: FlowMatchingConfig, expert_vb: VarBuilder<'static>, heads_vb: VarBuilder) -> Result<Self> {
         let width = expert_cfg.hidden_size;
-        if width % 2 != 0 {
+        if !width.is_multiple_of(2) {
             return Err(Error::Config(format!("action expert width {width} must be even (sin/cos time embedding)")));
         }
         let a = cfg.action_dim;

@@ -3,9 +3,9 @@
 //! Per chunk step: LayerNorm(A·d) → Linear → ReLU → blocks of `x + ReLU(Linear(LN x))` →
 //! LayerNorm → Linear → A. LayerNorm eps is torch's default 1e-5.
 
+use crate::nn::Linear;
 use candle_core::{Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
-use crate::nn::Linear;
 
 use crate::nn::{layer_norm, linear};
 
@@ -47,10 +47,7 @@ impl MlpResNetHead {
             blocks.push(ResBlock { norm: ln(hidden, b.pp("0"))?, fc: linear(hidden, hidden, b.pp("1"))? });
         }
         if blocks.is_empty() {
-            return Err(Error::MissingTensor {
-                name: "model.mlp_resnet_blocks.0.ffn.1.weight".into(),
-                expected: vec![hidden, hidden],
-            });
+            return Err(Error::MissingTensor { name: "model.mlp_resnet_blocks.0.ffn.1.weight".into(), expected: vec![hidden, hidden] });
         }
         Ok(Self {
             layer_norm1: ln(input, vb.pp("layer_norm1"))?,

@@ -77,7 +77,9 @@ enum Core {
     Blas(&'static Blas),
     /// candle's own kernel (the `gemm` crate): on candle's thread count, or on the calling
     /// thread alone (`serial`) where the caller already runs one task per core.
-    Gemm { serial: bool },
+    Gemm {
+        serial: bool,
+    },
 }
 
 impl Core {
@@ -103,8 +105,25 @@ impl Core {
                 // `alpha` scales the old `c`, its `beta` the product.)
                 unsafe {
                     gemm::gemm(
-                        m, n, k, c.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), a_cs as isize, a_rs as isize, b.as_ptr(), b_cs as isize, b_rs as isize, 0.0, alpha,
-                        false, false, false, par,
+                        m,
+                        n,
+                        k,
+                        c.as_mut_ptr(),
+                        1,
+                        n as isize,
+                        false,
+                        a.as_ptr(),
+                        a_cs as isize,
+                        a_rs as isize,
+                        b.as_ptr(),
+                        b_cs as isize,
+                        b_rs as isize,
+                        0.0,
+                        alpha,
+                        false,
+                        false,
+                        false,
+                        par,
                     )
                 };
                 Ok(())
@@ -116,9 +135,7 @@ impl Core {
 fn fused_applies(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> bool {
     let all_f32 = [q, k, v].iter().chain(mask.iter()).all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
     let shapes = match (q.dims4(), k.dims4(), v.dims4()) {
-        (Ok((b, h, _, hd)), Ok((bk, hk, t, hdk)), Ok(vd)) => {
-            b == bk && hk > 0 && h % hk == 0 && hd == hdk && vd == (bk, hk, t, hdk)
-        }
+        (Ok((b, h, _, hd)), Ok((bk, hk, t, hdk)), Ok(vd)) => b == bk && hk > 0 && h % hk == 0 && hd == hdk && vd == (bk, hk, t, hdk),
         _ => false,
     };
     all_f32 && shapes && mask.is_none_or(|m| m.rank() == 4)
@@ -129,10 +146,14 @@ fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Optio
     let run = |mask: Option<(&[f32], usize, usize)>| -> Result<Vec<f32>> {
         let mut out = vec![0f32; nb * h * s * hd];
         let heads = Heads { h, hk, s, t, hd, scale: scale as f32, mask };
-        with_cpu_f32(q, |q| with_cpu_f32(k, |k| with_cpu_f32(v, |v| match core {
-            Core::Gemm { .. } => heads.in_query_blocks(q, k, v, &mut out),
-            Core::Blas(_) => heads.one_by_one(core, q, k, v, &mut out),
-        })))????;
+        with_cpu_f32(q, |q| {
+            with_cpu_f32(k, |k| {
+                with_cpu_f32(v, |v| match core {
+                    Core::Gemm { .. } => heads.in_query_blocks(q, k, v, &mut out),
+                    Core::Blas(_) => heads.one_by_one(core, q, k, v, &mut out),
+                })
+            })
+        })????;
         Ok(out)
     };
     let out = match mask {

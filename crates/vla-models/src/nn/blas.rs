@@ -121,7 +121,19 @@ impl Blas {
     /// Row-major `c = alpha · op(a) · op(b) + beta · c` for `op(a)` `[m, k]`, `op(b)` `[k, n]`
     /// (`trans_*`: the slice holds the transpose), all densely packed.
     #[allow(clippy::too_many_arguments)]
-    pub fn sgemm(&self, trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, alpha: f32, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) -> candle_core::Result<()> {
+    pub fn sgemm(
+        &self,
+        trans_a: bool,
+        trans_b: bool,
+        m: usize,
+        n: usize,
+        k: usize,
+        alpha: f32,
+        a: &[f32],
+        b: &[f32],
+        beta: f32,
+        c: &mut [f32],
+    ) -> candle_core::Result<()> {
         let g = Gemm::new(trans_a, trans_b, m, n, k, (a.len(), b.len(), c.len()))?;
         // SAFETY: `Gemm::new` checked that the slices hold what the shapes and leading
         // dimensions address.
@@ -146,13 +158,21 @@ impl Blas {
 
     /// As [`Self::sgemm`] with bf16 operands, accumulated and written in f32 (`beta` 0).
     #[allow(clippy::too_many_arguments)]
-    fn gemm_bf16(&self, trans_a: bool, trans_b: bool, m: usize, n: usize, k: usize, a: &[half::bf16], b: &[half::bf16], c: &mut [f32]) -> candle_core::Result<()> {
+    fn gemm_bf16(
+        &self,
+        trans_a: bool,
+        trans_b: bool,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[half::bf16],
+        b: &[half::bf16],
+        c: &mut [f32],
+    ) -> candle_core::Result<()> {
         let gemm = self.gemm_bf16.ok_or_else(|| candle_core::Error::Msg("blas: this library has no bf16 GEMM".into()))?;
         let g = Gemm::new(trans_a, trans_b, m, n, k, (a.len(), b.len(), c.len()))?;
         // SAFETY: as for `sgemm`; bf16 is 16 plain bits, the layout MKL's MKL_BF16 expects.
-        unsafe {
-            gemm(ROW_MAJOR, g.ta, g.tb, g.m, g.n, g.k, 1.0, a.as_ptr() as *const u16, g.lda, b.as_ptr() as *const u16, g.ldb, 0.0, c.as_mut_ptr(), g.n)
-        };
+        unsafe { gemm(ROW_MAJOR, g.ta, g.tb, g.m, g.n, g.k, 1.0, a.as_ptr() as *const u16, g.lda, b.as_ptr() as *const u16, g.ldb, 0.0, c.as_mut_ptr(), g.n) };
         Ok(())
     }
 }
@@ -272,7 +292,8 @@ impl Blas {
         let size = unsafe { size(B_MATRIX, g.m, g.n, g.k) };
         let layout = std::alloc::Layout::from_size_align(size.max(1), 64).map_err(|e| candle_core::Error::Msg(format!("blas pack: {e}")))?;
         // SAFETY: a non-zero size; null is handled.
-        let buf = std::ptr::NonNull::new(unsafe { std::alloc::alloc(layout) }).ok_or_else(|| candle_core::Error::Msg(format!("blas pack: cannot allocate {size} bytes")))?;
+        let buf = std::ptr::NonNull::new(unsafe { std::alloc::alloc(layout) })
+            .ok_or_else(|| candle_core::Error::Msg(format!("blas pack: cannot allocate {size} bytes")))?;
         let packed = PackedWeight { blas: self, buf, layout, n, k };
         // SAFETY: `src` is the contiguous `[n, k]` weight, `buf` the size MKL asked for,
         // aligned as it recommends; `wᵀ` is op(B) `[K, N]` with ld = K.

@@ -137,7 +137,6 @@ fn silu(x: f32) -> f32 {
     x / (1.0 + super::simd::exp(-x))
 }
 
-
 /// timm's exact GELU in one vectorized pass on CPU f32 tensors; candle's `gelu_erf` (a
 /// scalar `erf` per element) elsewhere.
 pub fn gelu_erf(x: &Tensor) -> candle_core::Result<Tensor> {

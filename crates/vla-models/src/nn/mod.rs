@@ -54,7 +54,10 @@ pub struct Linear {
 enum Inner {
     Plain(candle_nn::Linear),
     /// Packed at load in place of the plain copy (`Arc`: a clone shares it).
-    Panels { w: std::sync::Arc<panels::PanelWeight>, bias: Option<Tensor> },
+    Panels {
+        w: std::sync::Arc<panels::PanelWeight>,
+        bias: Option<Tensor>,
+    },
 }
 
 /// Which weights go into panels without a BLAS: `VLA_SERVE_PANELS=off` none, `head` the LM
@@ -135,7 +138,9 @@ impl Module for Linear {
         let (y, bias) = match &self.inner {
             Inner::Panels { w, bias } => return w.forward_biased(x, bias.as_ref()),
             Inner::Plain(l) => match blas::get() {
-                Some(b) if x.device().is_cpu() && x.dtype() == l.weight().dtype() && (x.dtype() == DType::F32 || (x.dtype() == DType::BF16 && b.has_bf16())) => {
+                Some(b)
+                    if x.device().is_cpu() && x.dtype() == l.weight().dtype() && (x.dtype() == DType::F32 || (x.dtype() == DType::BF16 && b.has_bf16())) =>
+                {
                     (b.linear(x, l.weight())?, l.bias())
                 }
                 _ => return l.forward(x),

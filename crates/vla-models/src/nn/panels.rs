@@ -180,7 +180,10 @@ impl PanelWeight {
         with_cpu_f32(&x, |a| match bias {
             // Borrowed, not copied: a decode step's q/k/v biases are read every token.
             Some(b) => with_cpu_f32(b, |b| run(a, Some(b))),
-            None => Ok(run(a, None)),
+            None => {
+                run(a, None);
+                Ok(())
+            }
         })??;
         Tensor::from_vec(c, out, &Device::Cpu)
     }
@@ -416,7 +419,7 @@ unsafe fn kernel<const R: usize, const PACKED: bool>(t: Tile) {
         }
     };
     let lines = (t.prefetch.len() / NR).min(kl);
-    let every = if lines > 0 { kl / lines } else { 0 };
+    let every = kl.checked_div(lines).unwrap_or(0);
     let mut kk = 0;
     for line in 0..lines {
         _mm_prefetch::<_MM_HINT_T1>(t.prefetch.as_ptr().add(line * NR) as *const i8);

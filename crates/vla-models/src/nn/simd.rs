@@ -27,7 +27,7 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 5e-1;
     let y = p * r * r + r + 1.0;
     // 2^(n-1) · 2 for n in [-125, 128], so n = 128 stays finite.
     let ni = t.to_bits().wrapping_sub(SHIFTER.to_bits()) as i32;
@@ -123,6 +123,8 @@ multiversion!(silu_mul(gate: &[f32], up: &[f32], out: &mut [f32]) {
 /// relative error < 1.2e-7 over the whole range, so the GELU's negative tail keeps its
 /// relative accuracy (no `1 + erf` cancellation).
 #[inline(always)]
+// The fit's coefficients as published, though f32 rounds their last digits.
+#[allow(clippy::excessive_precision)]
 fn erfc_nonneg(z: f32) -> f32 {
     let t = 1.0 / (1.0 + 0.5 * z);
     let mut p = 0.170_872_77_f32;
@@ -241,7 +243,11 @@ mod tests {
                     f = (k as f64 / 2.0) / (z + f);
                 }
                 let erfc = (-z * z).exp() / std::f64::consts::PI.sqrt() / (z + f);
-                if y > 0.0 { 1.0 - 0.5 * erfc } else { 0.5 * erfc }
+                if y > 0.0 {
+                    1.0 - 0.5 * erfc
+                } else {
+                    0.5 * erfc
+                }
             }
         }
         let mut x = -12.0f32;

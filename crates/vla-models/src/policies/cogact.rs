@@ -21,8 +21,8 @@ use uaor::{Controller, Params, SampleRequest, Trace};
 
 use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction, SamplingInfo};
 use crate::checkpoint::{
-    find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, TorchLayout, Weights,
-    INDEX_FILE, SINGLE_FILE,
+    find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, TorchLayout, Weights, INDEX_FILE,
+    SINGLE_FILE,
 };
 use crate::decoder::{pad_batch, AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
 use crate::heads::{Dit, DitConfig, SamplerKind, SamplingConfig, SamplingPlan};
@@ -170,10 +170,7 @@ fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<VarBuilder<'st
     }
     let ckpts = dir.join(TORCH_LAYOUT.dir);
     if !ckpts.is_dir() {
-        return Err(Error::Checkpoint {
-            path: dir.into(),
-            message: format!("neither a converted {SINGLE_FILE} / {INDEX_FILE} nor a checkpoints/*.pt"),
-        });
+        return Err(Error::Checkpoint { path: dir.into(), message: format!("neither a converted {SINGLE_FILE} / {INDEX_FILE} nor a checkpoints/*.pt") });
     }
     let pt = find_single_file(ckpts, "pt")?;
     let archive = TorchArchive::open(&pt)?;
@@ -278,8 +275,7 @@ impl CogAct {
         let stats = DatasetStatistics::load(dir)?;
         let action_stats = stats.select(opts.unnorm_key.as_deref())?.action.clone();
         let tokenizer = load_tokenizer(opts.tokenizer.as_deref().unwrap_or(dir))?;
-        let specials =
-            Specials { bos: token_id(&tokenizer, "<s>")?, eos: token_id(&tokenizer, "</s>")?, space: token_id(&tokenizer, "\u{2581}")? };
+        let specials = Specials { bos: token_id(&tokenizer, "<s>")?, eos: token_id(&tokenizer, "</s>")?, space: token_id(&tokenizer, "\u{2581}")? };
         opts.sampling.validate()?;
         SamplingPlan::new(dit_cfg.diffusion_steps, &opts.sampling)?;
         let info = Self::make_info(&opts, &vision, &decoder, &dit, &action_stats)?;
@@ -289,10 +285,7 @@ impl CogAct {
     fn make_info(opts: &CogactOptions, vision: &FusedBackbone, decoder: &Decoder, dit: &Dit, action: &NormStats) -> Result<PolicyInfo> {
         let action_dim = dit.config().in_channels;
         if action.dim() != action_dim || action_dim <= GRIPPER_DIM {
-            return Err(Error::Config(format!(
-                "action statistics have {} dims, the action model predicts {action_dim} (need > {GRIPPER_DIM})",
-                action.dim()
-            )));
+            return Err(Error::Config(format!("action statistics have {} dims, the action model predicts {action_dim} (need > {GRIPPER_DIM})", action.dim())));
         }
         let (action_low, action_high) = action_bounds(action)?;
         Ok(PolicyInfo {
@@ -342,8 +335,7 @@ impl CogAct {
     }
 
     fn validate(&self, i: usize, obs: &Observation, o: &PredictOptions) -> Result<()> {
-        let invalid =
-            |field: &str, message: String| Err(Error::InvalidInput { field: field.into(), message: format!("sample {i}: {message}") });
+        let invalid = |field: &str, message: String| Err(Error::InvalidInput { field: field.into(), message: format!("sample {i}: {message}") });
         if obs.images.len() != 1 {
             return invalid("images", format!("expected 1 image (primary), got {}", obs.images.len()));
         }
@@ -352,9 +344,7 @@ impl CogAct {
         }
         let n = self.info.horizon * self.info.action_dim;
         match &o.noise {
-            Some(v) if v.len() != n => {
-                invalid("noise", format!("expected {n} values ([{}, {}]), got {}", self.info.horizon, self.info.action_dim, v.len()))
-            }
+            Some(v) if v.len() != n => invalid("noise", format!("expected {n} values ([{}, {}]), got {}", self.info.horizon, self.info.action_dim, v.len())),
             Some(v) if v.iter().any(|x| !x.is_finite()) => invalid("noise", "values must be finite".into()),
             _ => Ok(()),
         }
@@ -408,10 +398,7 @@ impl CogAct {
             .zip(batch)
             .map(|(s, (_, o))| {
                 let parts = o.uaor.as_ref().map(|p| p.memory).unwrap_or_default();
-                Ok(UaorSample {
-                    memory: uaor::build_memory(&parts, Some(&s.patches), None, Some(&s.text))?,
-                    action_positions: vec![s.len - 1],
-                })
+                Ok(UaorSample { memory: uaor::build_memory(&parts, Some(&s.patches), None, Some(&s.text))?, action_positions: vec![s.len - 1] })
             })
             .collect()
     }
@@ -422,14 +409,12 @@ impl CogAct {
             self.validate(i, obs, o)?;
         }
         let patches = self.projector.forward(&self.vision.forward(&self.pixels(batch)?)?)?;
-        let seqs =
-            batch.iter().enumerate().map(|(b, (obs, _))| self.assemble(&obs.instruction, patches.get(b)?)).collect::<Result<Vec<_>>>()?;
+        let seqs = batch.iter().enumerate().map(|(b, (obs, _))| self.assemble(&obs.instruction, patches.get(b)?)).collect::<Result<Vec<_>>>()?;
         let (embeds, mask) = self.pad(&seqs)?;
         let samples = self.uaor_samples(&seqs, batch)?;
         let requests = batch.iter().map(|(_, o)| SampleRequest { params: o.uaor.clone(), trace: o.trace }).collect();
         let mut controller = Controller::new(self.decoder.num_layers(), requests)?;
-        let out =
-            self.decoder.forward(DecoderInput::new(&embeds, &mask).with_uaor(Uaor { controller: &mut controller, samples: &samples }))?;
+        let out = self.decoder.forward(DecoderInput::new(&embeds, &mask).with_uaor(Uaor { controller: &mut controller, samples: &samples }))?;
         let rows = seqs.iter().enumerate().map(|(b, s)| Ok(out.hidden.get(b)?.get(s.len - 1)?)).collect::<Result<Vec<_>>>()?;
         Ok((Tensor::stack(&rows, 0)?.to_dtype(DType::F32)?, controller.traces()))
     }
@@ -463,18 +448,11 @@ impl CogAct {
                 rows[i] = Some(out.get(j)?);
             }
         }
-        let rows =
-            rows.into_iter().map(|r| r.ok_or_else(|| Error::Config("a sample was not sampled".into()))).collect::<Result<Vec<_>>>()?;
+        let rows = rows.into_iter().map(|r| r.ok_or_else(|| Error::Config("a sample was not sampled".into()))).collect::<Result<Vec<_>>>()?;
         Ok(Tensor::stack(&rows, 0)?)
     }
 
-    fn sample_group(
-        &self,
-        cognition: &Tensor,
-        batch: &[(Observation, PredictOptions)],
-        configs: &[SamplingConfig],
-        idx: &[usize],
-    ) -> Result<Tensor> {
+    fn sample_group(&self, cognition: &Tensor, batch: &[(Observation, PredictOptions)], configs: &[SamplingConfig], idx: &[usize]) -> Result<Tensor> {
         let (t, c, dev) = (self.info.horizon, self.info.action_dim, self.dit.device().clone());
         let plan = SamplingPlan::new(self.dit.config().diffusion_steps, &configs[idx[0]])?;
         let ids = Tensor::new(idx.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), cognition.device())?;
@@ -561,5 +539,4 @@ mod tests {
         assert_eq!(sequential_name("projector.projector.fc3.bias"), "projector.projector.4.bias");
         assert_eq!(sequential_name("llm_backbone.llm.lm_head.weight"), "llm_backbone.llm.lm_head.weight");
     }
-
 }

@@ -12,7 +12,7 @@ use serde::Deserialize;
 use serde_json::Value;
 use uaor::{Controller, SampleRequest, Trace};
 
-use super::{Observation, Policy, PolicyInfo, PolicyTrace, Prediction, PredictOptions};
+use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction};
 use crate::checkpoint::{get_checked, load_tokenizer, RobotObsStats, Tokenizer, Weights};
 use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, KvCache, LmHead, Uaor, UaorSample};
 use crate::image::{pil_resize, PilFilter, RgbImage};
@@ -243,14 +243,18 @@ impl LlavaVla {
     /// The 15 proprio bin ids: `((obs - mean) / (std + 1e-5)) / 3`, then the bin tokenizer.
     pub fn proprio_ids(&self, robot_obs: &[f32]) -> Result<Vec<u32>> {
         if robot_obs.len() != PROPRIO_DIM || robot_obs.iter().any(|v| !v.is_finite()) {
-            return Err(Error::InvalidInput { field: "proprio".into(), message: format!("expected {PROPRIO_DIM} finite robot_obs values, got {}", robot_obs.len()) });
+            return Err(Error::InvalidInput {
+                field: "proprio".into(),
+                message: format!("expected {PROPRIO_DIM} finite robot_obs values, got {}", robot_obs.len()),
+            });
         }
         let s = &self.stats;
         Ok(robot_obs.iter().enumerate().map(|(i, &v)| self.bins.encode(((v as f64 - s.mean[i]) / (s.std[i] + 1e-5)) / 3.0)).collect())
     }
 
     fn tokenize(&self, text: &str) -> Result<Vec<u32>> {
-        let enc = self.tokenizer.encode(text, false).map_err(|e| Error::InvalidInput { field: "instruction".into(), message: format!("cannot tokenize: {e}") })?;
+        let enc =
+            self.tokenizer.encode(text, false).map_err(|e| Error::InvalidInput { field: "instruction".into(), message: format!("cannot tokenize: {e}") })?;
         Ok(enc.get_ids().to_vec())
     }
 
@@ -309,7 +313,10 @@ impl LlavaVla {
         let (head, tail) = self.prompt_ids(&obs.instruction, &proprio)?;
         let visual = self.visual_tokens(obs)?;
         let dev = &self.opts.device;
-        let embeds = Tensor::cat(&[self.decoder.embed(&Tensor::new(head.as_slice(), dev)?)?, visual.clone(), self.decoder.embed(&Tensor::new(tail.as_slice(), dev)?)?], 0)?;
+        let embeds = Tensor::cat(
+            &[self.decoder.embed(&Tensor::new(head.as_slice(), dev)?)?, visual.clone(), self.decoder.embed(&Tensor::new(tail.as_slice(), dev)?)?],
+            0,
+        )?;
         let vision = match (&self.newline, self.opts.newline_in_memory) {
             (Some(_), false) => visual.narrow(0, 0, visual.dim(0)? - 1)?,
             _ => visual,

@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use serde::Deserialize;
 use uaor::{Controller, SampleRequest};
 
-use super::{Observation, Policy, PolicyInfo, PolicyTrace, Prediction, PredictOptions};
+use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction};
 use crate::checkpoint::{find_oft_head, load_state_dict, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, Weights};
 use crate::decoder::{pad_batch, AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
 use crate::heads::MlpResNetHead;
@@ -114,7 +114,13 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 /// (-1 open, +1 close). `sign(0) = 0` as numpy's.
 pub fn libero_gripper(g: f64) -> f64 {
     let x = 2.0 * g - 1.0;
-    -(if x > 0.0 { 1.0 } else if x < 0.0 { -1.0 } else { 0.0 })
+    -(if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        -1.0
+    } else {
+        0.0
+    })
 }
 
 /// Actions per chunk for the platforms OFT was trained on.
@@ -150,11 +156,7 @@ impl OpenVlaOft {
         let stats = DatasetStatistics::load(dir)?;
         let entry = stats.select(opts.unnorm_key.as_deref())?;
         let tokenizer = load_tokenizer(dir)?;
-        let specials = Specials {
-            bos: token_id(&tokenizer, "<s>")?,
-            eos: token_id(&tokenizer, "</s>")?,
-            space: token_id(&tokenizer, "\u{2581}")?,
-        };
+        let specials = Specials { bos: token_id(&tokenizer, "<s>")?, eos: token_id(&tokenizer, "</s>")?, space: token_id(&tokenizer, "\u{2581}")? };
         let proprio_dim = proprio_projector.as_ref().map(|_| entry.proprio().map(NormStats::dim)).transpose()?;
         let info = Self::make_info(&opts, &vision, &decoder, &head, proprio_dim, &entry.action)?;
         Ok(Self {
@@ -223,10 +225,8 @@ impl OpenVlaOft {
     /// Prompt ids incl. BOS and the trailing "▁" (`P` in the spec).
     pub fn prompt_ids(&self, instruction: &str) -> Result<Vec<u32>> {
         let prompt = format!("In: What action should the robot take to {}?\nOut:", instruction.to_lowercase());
-        let enc = self.tokenizer.encode(prompt, true).map_err(|e| Error::InvalidInput {
-            field: "instruction".into(),
-            message: format!("cannot tokenize: {e}"),
-        })?;
+        let enc =
+            self.tokenizer.encode(prompt, true).map_err(|e| Error::InvalidInput { field: "instruction".into(), message: format!("cannot tokenize: {e}") })?;
         let mut ids = enc.get_ids().to_vec();
         if ids.first() != Some(&self.specials.bos) {
             ids.insert(0, self.specials.bos);
@@ -255,14 +255,12 @@ impl OpenVlaOft {
             });
         }
         match (&obs.proprio, self.info.proprio_dim) {
-            (Some(p), Some(d)) if p.len() != d => Err(Error::InvalidInput {
-                field: "proprio".into(),
-                message: format!("sample {i}: expected {d} values, got {}", p.len()),
-            }),
-            (Some(p), Some(_)) if p.iter().any(|v| !v.is_finite()) => Err(Error::InvalidInput {
-                field: "proprio".into(),
-                message: format!("sample {i}: values must be finite"),
-            }),
+            (Some(p), Some(d)) if p.len() != d => {
+                Err(Error::InvalidInput { field: "proprio".into(), message: format!("sample {i}: expected {d} values, got {}", p.len()) })
+            }
+            (Some(p), Some(_)) if p.iter().any(|v| !v.is_finite()) => {
+                Err(Error::InvalidInput { field: "proprio".into(), message: format!("sample {i}: values must be finite") })
+            }
             (None, Some(d)) => Err(Error::InvalidInput { field: "proprio".into(), message: format!("sample {i}: this model needs {d} proprio values") }),
             (Some(_), None) => Err(Error::InvalidInput { field: "proprio".into(), message: "this model takes no proprio".into() }),
             _ => Ok(()),
@@ -287,10 +285,8 @@ impl OpenVlaOft {
     /// The proprio token `[B, 1, d]` (normalized, clipped, projected), if the model has one.
     fn proprio_tokens(&self, batch: &[(Observation, PredictOptions)]) -> Result<Option<Tensor>> {
         let (Some(proj), Some(stats)) = (&self.proprio_projector, &self.proprio_stats) else { return Ok(None) };
-        let rows = batch
-            .iter()
-            .map(|(obs, _)| normalize_bounds_q01_q99("proprio", obs.proprio.as_deref().unwrap_or(&[]), stats))
-            .collect::<Result<Vec<_>>>()?;
+        let rows =
+            batch.iter().map(|(obs, _)| normalize_bounds_q01_q99("proprio", obs.proprio.as_deref().unwrap_or(&[]), stats)).collect::<Result<Vec<_>>>()?;
         let flat: Vec<f32> = rows.concat();
         let t = Tensor::from_vec(flat, (batch.len(), stats.dim()), &self.opts.device)?.to_dtype(self.opts.dtype)?;
         Ok(Some(per_sample(&t, |row| proj.forward(row))?.unsqueeze(1)?))
@@ -344,10 +340,7 @@ impl OpenVlaOft {
             .map(|(s, (_, o))| {
                 let parts = o.uaor.as_ref().map(|p| p.memory).unwrap_or_default();
                 let (v, p, t) = &s.memory_parts;
-                Ok(UaorSample {
-                    memory: uaor::build_memory(&parts, Some(v), p.as_ref(), Some(t))?,
-                    action_positions: self.entropy_positions(s.len),
-                })
+                Ok(UaorSample { memory: uaor::build_memory(&parts, Some(v), p.as_ref(), Some(t))?, action_positions: self.entropy_positions(s.len) })
             })
             .collect()
     }
@@ -385,11 +378,7 @@ impl OpenVlaOft {
         let mut controller = Controller::new(self.decoder.num_layers(), requests)?;
         let out = self.decoder.forward(DecoderInput::new(&embeds, &mask).with_uaor(Uaor { controller: &mut controller, samples: &samples }))?;
         let n = self.slots();
-        let states = seqs
-            .iter()
-            .enumerate()
-            .map(|(b, s)| Ok(out.hidden.get(b)?.narrow(0, s.len - n - 2, n)?))
-            .collect::<Result<Vec<_>>>()?;
+        let states = seqs.iter().enumerate().map(|(b, s)| Ok(out.hidden.get(b)?.narrow(0, s.len - n - 2, n)?)).collect::<Result<Vec<_>>>()?;
         let normalized = per_sample(&Tensor::stack(&states, 0)?, |s| self.head.forward(s))?;
         Ok((normalized, controller.traces()))
     }
@@ -409,9 +398,7 @@ impl Policy for OpenVlaOft {
         traces
             .into_iter()
             .enumerate()
-            .map(|(b, trace)| {
-                Ok(Prediction { actions: self.unnormalize(&normalized.get(b)?)?, trace: trace.map(PolicyTrace::Single) })
-            })
+            .map(|(b, trace)| Ok(Prediction { actions: self.unnormalize(&normalized.get(b)?)?, trace: trace.map(PolicyTrace::Single) }))
             .collect()
     }
 }

@@ -16,9 +16,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::nn::Linear;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
-use crate::nn::Linear;
 use serde::Deserialize;
 use uaor::{Controller, Params, SampleRequest, Trace};
 
@@ -306,11 +306,7 @@ impl Pi0 {
     fn check_towers(lm: &DecoderConfig, ex: &DecoderConfig) -> Result<()> {
         let shape = |c: &DecoderConfig| (c.num_hidden_layers, c.num_kv_heads(), c.head_dim());
         if shape(lm) != shape(ex) {
-            return Err(Error::Config(format!(
-                "the action expert (depth, kv heads, head_dim) {:?} must match the VLM's {:?}",
-                shape(ex),
-                shape(lm)
-            )));
+            return Err(Error::Config(format!("the action expert (depth, kv heads, head_dim) {:?} must match the VLM's {:?}", shape(ex), shape(lm))));
         }
         Ok(())
     }
@@ -383,7 +379,7 @@ impl Pi0 {
     /// openpi's prompt: strip, `_` and newlines to spaces, BOS + ids + ids("\n"), truncated to
     /// `max_token_len`, right-padded with id 0. Returns the padded ids and the real count.
     pub fn prompt_ids(&self, instruction: &str) -> Result<(Vec<u32>, usize)> {
-        let cleaned = instruction.trim().replace('_', " ").replace('\n', " ");
+        let cleaned = instruction.trim().replace(['_', '\n'], " ");
         let enc = self
             .tokenizer
             .encode(cleaned.as_str(), true)
@@ -465,14 +461,17 @@ impl Pi0 {
             parts.extend(std::iter::repeat_n(&blank, CAMERAS.len() - active));
             parts.push(&text);
             rows.push(Tensor::cat(&parts, 0)?);
-            let v: Vec<bool> =
-                (0..CAMERAS.len()).flat_map(|c| std::iter::repeat_n(c < active, n_img)).chain((0..ids.len()).map(|j| j < n_text)).collect();
+            let v: Vec<bool> = (0..CAMERAS.len()).flat_map(|c| std::iter::repeat_n(c < active, n_img)).chain((0..ids.len()).map(|j| j < n_text)).collect();
             // cumsum(valid) − 1; padding keeps its predecessor's position (clamped at 0, as it is never seen).
             let mut seen = 0u32;
-            positions.push(v.iter().map(|&r| {
-                seen += r as u32;
-                seen.saturating_sub(1)
-            }).collect::<Vec<_>>());
+            positions.push(
+                v.iter()
+                    .map(|&r| {
+                        seen += r as u32;
+                        seen.saturating_sub(1)
+                    })
+                    .collect::<Vec<_>>(),
+            );
             let memory_parts = o.uaor.as_ref().map(|p| p.memory).unwrap_or_default();
             let vision_mem = Tensor::cat(&cams, 0)?;
             samples.push(UaorSample {

@@ -152,7 +152,10 @@ pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {
     let s = sizes(size)?;
     let rows = (s.base_vocab + SPECIALS.len()).div_ceil(64) * 64;
     write_json(&dir.join("tokenizer.json"), &tokenizer(s.base_vocab))?;
-    write_json(&dir.join("tokenizer_config.json"), &json!({"model_max_length": 32768, "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>", "tokenizer_class": "Qwen2Tokenizer"}))?;
+    write_json(
+        &dir.join("tokenizer_config.json"),
+        &json!({"model_max_length": 32768, "eos_token": "<|im_end|>", "pad_token": "<|endoftext|>", "tokenizer_class": "Qwen2Tokenizer"}),
+    )?;
     let mut ts = TensorSet::new(seed, dtype);
     vision(&mut ts, &s)?;
     language(&mut ts, &s, rows)?;

@@ -129,7 +129,8 @@ pub fn write_llama_tokenizer(dir: &Path) -> Result<usize> {
     vocab.push("\u{2581}".into());
     vocab.extend((0x21u8..0x7f).map(|c| (c as char).to_string()));
     let vmap: serde_json::Map<String, Value> = vocab.iter().enumerate().map(|(i, t)| (t.clone(), json!(i))).collect();
-    let special = |id: usize, s: &str| json!({"id": id, "content": s, "single_word": false, "lstrip": false, "rstrip": false, "normalized": false, "special": true});
+    let special =
+        |id: usize, s: &str| json!({"id": id, "content": s, "single_word": false, "lstrip": false, "rstrip": false, "normalized": false, "special": true});
     let tok = json!({
         "version": "1.0", "truncation": null, "padding": null,
         "added_tokens": [special(0, "<unk>"), special(1, "<s>"), special(2, "</s>")],

@@ -93,7 +93,8 @@ fn tokenizer() -> Value {
     vocab.push("\u{2581}".into());
     vocab.extend((0x21u8..0x7f).map(|c| (c as char).to_string()));
     let vmap: serde_json::Map<String, Value> = vocab.iter().enumerate().map(|(i, t)| (t.clone(), json!(i))).collect();
-    let special = |id: usize, s: &str| json!({"id": id, "content": s, "single_word": false, "lstrip": false, "rstrip": false, "normalized": false, "special": true});
+    let special =
+        |id: usize, s: &str| json!({"id": id, "content": s, "single_word": false, "lstrip": false, "rstrip": false, "normalized": false, "special": true});
     json!({"version": "1.0", "truncation": null, "padding": null,
         "added_tokens": [special(0, "<pad>"), special(1, "<eos>"), special(2, "<bos>"), special(3, "<unk>")],
         "normalizer": {"type": "Replace", "pattern": {"String": " "}, "content": "\u{2581}"},

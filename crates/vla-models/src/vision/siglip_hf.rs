@@ -3,9 +3,9 @@
 //! tower stores it. Loads only the stored encoder layers and returns the last one's output
 //! without `post_layernorm` (LLaVA deletes the last layer and reads `hidden_states[-1]`).
 
+use crate::nn::Linear;
 use candle_core::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, VarBuilder};
-use crate::nn::Linear;
 use serde::Deserialize;
 
 use crate::checkpoint::get_checked;

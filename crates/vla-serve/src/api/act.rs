@@ -14,10 +14,10 @@ use axum::Json;
 use base64::Engine as _;
 use serde_json::{json, Map, Value};
 
-use crate::error::{ServeError, ServeResult};
-use crate::request::{ImageInput, RequestInput};
 use crate::api::body::{base64_field, client_deadline, read_body};
 use crate::engine::service::App;
+use crate::error::{ServeError, ServeResult};
+use crate::request::{ImageInput, RequestInput};
 
 /// A decoded json-numpy array.
 #[derive(Debug, PartialEq)]

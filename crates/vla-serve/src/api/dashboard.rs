@@ -11,14 +11,12 @@ use axum::routing::get;
 use axum::{Json, Router};
 use serde_json::{json, Value};
 
-use crate::engine::ModelState;
 use crate::engine::service::App;
+use crate::engine::ModelState;
 
 const INDEX_HTML: &str = include_str!("../../assets/dashboard/index.html");
 const APP_JS: &str = include_str!("../../assets/dashboard/app.js");
 const STYLE_CSS: &str = include_str!("../../assets/dashboard/style.css");
-
-/// The last few traces of each model, as `[(layer, entropy, injected)]` per forward.
 
 /// The page and its assets (open, like `/healthz`: they hold no data).
 pub fn pages() -> Router<Arc<App>> {
@@ -47,7 +45,10 @@ fn model_json(app: &App, name: &str, state: &ModelState) -> Value {
         ModelState::Ready(info) => {
             v["state"] = json!("ready");
             v["info"] = json!({"family": info.family, "num_layers": info.num_layers, "image_size": info.image_size, "cameras": info.cameras, "proprio_dim": info.proprio_dim, "horizon": info.horizon, "action_dim": info.action_dim});
-            v["uaor"] = info.default_uaor.as_ref().map_or(json!({"enabled": false}), |p| json!({"enabled": true, "gamma": short(p.gamma), "alpha": short(p.alpha), "trigger": p.trigger, "window": p.window_for(info.num_layers)}));
+            v["uaor"] = info.default_uaor.as_ref().map_or(
+                json!({"enabled": false}),
+                |p| json!({"enabled": true, "gamma": short(p.gamma), "alpha": short(p.alpha), "trigger": p.trigger, "window": p.window_for(info.num_layers)}),
+            );
         }
         ModelState::Loading { stage } => v["state"] = json!(format!("loading ({stage})")),
         ModelState::Failed(msg) => v["state"] = json!(format!("failed: {msg}")),

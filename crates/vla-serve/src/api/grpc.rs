@@ -11,11 +11,11 @@ use vla_models::policies::{PolicyInfo, PolicyTrace};
 use vla_models::ensemble::AdaptiveEnsembler;
 
 use crate::config::EnsembleConfig;
+use crate::engine::service::{Answer, App};
 use crate::engine::ModelState;
 use crate::error::{ServeError, ServeResult};
 use crate::request::overrides::{MemoryOverride, TriggerName, UaorOverrides};
 use crate::request::{ImageFormat, ImageInput, RequestInput};
-use crate::engine::service::{Answer, App};
 
 pub mod pb {
     tonic::include_proto!("vla.v1");
@@ -439,4 +439,53 @@ where
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     tokio::spawn(f(tx));
     Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::request::overrides::MemoryOverride;
+
+    /// The client's conversion and the server's are inverses: what `predict --server` sends
+    /// is what the server decodes, field for field.
+    #[test]
+    fn overrides_cross_the_wire_unchanged() -> ServeResult<()> {
+        let full = UaorOverrides {
+            enabled: Some(true),
+            gamma: Some(0.25),
+            alpha: Some(0.125),
+            top_k: Some(64),
+            trigger: Some(TriggerName::Random),
+            random_rate: Some(0.5),
+            random_seed: Some(9),
+            extractor: Some(uaor::Extractor::MeanPool),
+            phi: Some(uaor::Phi::Silu),
+            rescale: Some(false),
+            window: Some([1, 3]),
+            latch: Some(true),
+            location: Some(uaor::Location::CurrentAttn),
+            memory: Some(MemoryOverride { vision: Some(false), proprio: None, instruction: Some(true) }),
+        };
+        for o in [full, UaorOverrides::default(), UaorOverrides { enabled: Some(false), ..Default::default() }] {
+            assert_eq!(overrides(wire_overrides(&o))?, o);
+        }
+        let input = RequestInput {
+            instruction: "pick".into(),
+            images: vec![
+                ImageInput::Raw { data: vec![1, 2, 3], height: 1, width: 1, channels: 3 },
+                ImageInput::Encoded { format: Some(ImageFormat::Jpeg), data: vec![9] },
+            ],
+            proprio: vec![0.5],
+            seed: Some(4),
+            steps: Some(3),
+            ..Default::default()
+        };
+        let (model, back) = observation(wire_observation("m".into(), &input))?;
+        assert_eq!((model.as_str(), back.instruction, back.proprio, back.seed, back.steps), ("m", input.instruction, input.proprio, input.seed, input.steps));
+        assert!(matches!(
+            &back.images[..],
+            [ImageInput::Raw { height: 1, width: 1, channels: 3, .. }, ImageInput::Encoded { format: Some(ImageFormat::Jpeg), .. }]
+        ));
+        Ok(())
+    }
 }

@@ -18,9 +18,9 @@ use axum::Router;
 use rmpv::Value;
 use tokio::sync::watch;
 
+use crate::engine::service::{Answer, App};
 use crate::error::{Code, ServeError, ServeResult};
 use crate::request::{ImageInput, RequestInput};
-use crate::engine::service::{Answer, App};
 
 /// The endpoint's state: the app and the model it answers for.
 #[derive(Clone)]
@@ -31,10 +31,7 @@ struct Ws {
 }
 
 pub fn router(app: Arc<App>, model: Option<String>, stop: watch::Receiver<bool>) -> Router {
-    Router::new()
-        .route("/healthz", get(|| async { "OK\n" }))
-        .fallback(get(upgrade))
-        .with_state(Ws { app, model, stop })
+    Router::new().route("/healthz", get(|| async { "OK\n" })).fallback(get(upgrade)).with_state(Ws { app, model, stop })
 }
 
 async fn upgrade(State(ws): State<Ws>, headers: HeaderMap, up: WebSocketUpgrade) -> Response {
@@ -224,7 +221,8 @@ fn ndarray<'a>(v: &'a Value, field: &str) -> ServeResult<NdArray<'a>> {
         Some(Value::Binary(b)) => b.as_slice(),
         _ => return Err(bad("array data must be bytes")),
     };
-    let width = dtype_width(dtype).ok_or_else(|| ServeError::invalid(field, format!("dtype `{dtype}` is not accepted (numeric little-endian or byte dtypes only)")))?;
+    let width =
+        dtype_width(dtype).ok_or_else(|| ServeError::invalid(field, format!("dtype `{dtype}` is not accepted (numeric little-endian or byte dtypes only)")))?;
     let count = shape.iter().try_fold(1usize, |n, d| n.checked_mul(*d)).ok_or_else(|| bad("shape overflows"))?;
     if count.checked_mul(width) != Some(data.len()) {
         return Err(ServeError::invalid(field, format!("{} data bytes do not fill shape {shape:?} of {dtype}", data.len())));

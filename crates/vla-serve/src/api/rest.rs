@@ -13,11 +13,11 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 
 use crate::api::body::{base64_field, client_deadline, parse_json, read_body};
+use crate::engine::service::{Answer, App};
 use crate::engine::ModelState;
 use crate::error::{Code, ServeError, ServeResult};
 use crate::request::overrides::UaorOverrides;
 use crate::request::{ImageFormat, ImageInput, RequestInput};
-use crate::engine::service::{Answer, App};
 
 pub fn router(app: Arc<App>) -> Router {
     let guarded = Router::new()

@@ -154,10 +154,7 @@ impl Samples {
     pub fn collect(series: &[uaor::Trace], window: (usize, usize), num_layers: usize) -> Self {
         let last = window.1.min(num_layers.saturating_sub(2));
         let layers: Vec<usize> = (window.0..=last).collect();
-        let values = layers
-            .iter()
-            .map(|&l| series.iter().filter_map(|t| t.layers.iter().find(|x| x.layer == l)?.entropy).collect())
-            .collect();
+        let values = layers.iter().map(|&l| series.iter().filter_map(|t| t.layers.iter().find(|x| x.layer == l)?.entropy).collect()).collect();
         Self { layers, values }
     }
 
@@ -298,7 +295,18 @@ pub fn render(r: &Report) -> String {
     }
     let _ = writeln!(s, "\nwindow   layers        n   mean    p50  rate@γ  γ for target");
     for w in &r.windows {
-        let _ = writeln!(s, "{:<8} {:>3}..={:<3} {:>6} {:6.4} {:6.4} {:6.1}%  {}", w.name, w.window[0], w.window[1], w.n, w.mean, w.median, w.rate * 100.0, w.gamma_for_target);
+        let _ = writeln!(
+            s,
+            "{:<8} {:>3}..={:<3} {:>6} {:6.4} {:6.4} {:6.1}%  {}",
+            w.name,
+            w.window[0],
+            w.window[1],
+            w.n,
+            w.mean,
+            w.median,
+            w.rate * 100.0,
+            w.gamma_for_target
+        );
     }
     let _ = writeln!(s, "\nentropy histogram (all decisions):");
     let peak = r.histogram.iter().copied().max().unwrap_or(1).max(1);
@@ -332,10 +340,8 @@ pub fn write_config(src: &Path, dst: &Path, model: &str, gamma: f32) -> anyhow::
 pub fn with_gamma(text: &str, model: &str, gamma: f32) -> anyhow::Result<String> {
     let mut doc: toml_edit::DocumentMut = text.parse().context("parsing TOML")?;
     let models = doc.get_mut("models").and_then(|m| m.as_array_of_tables_mut()).context("no [[models]] tables")?;
-    let entry = models
-        .iter_mut()
-        .find(|t| t.get("name").and_then(|n| n.as_str()) == Some(model))
-        .with_context(|| format!("no [[models]] entry named `{model}`"))?;
+    let entry =
+        models.iter_mut().find(|t| t.get("name").and_then(|n| n.as_str()) == Some(model)).with_context(|| format!("no [[models]] entry named `{model}`"))?;
     if entry.get("uaor").is_none() {
         let mut t = toml_edit::Table::new();
         t.set_implicit(false);

@@ -60,7 +60,11 @@ impl Cli {
 }
 
 /// `predict`, then `--record`: only observations that got an answer are kept.
-fn predict(args: crate::commands::predict::PredictArgs, remote: crate::commands::client::RemoteArgs, record: crate::commands::record::RecordArgs) -> anyhow::Result<()> {
+fn predict(
+    args: crate::commands::predict::PredictArgs,
+    remote: crate::commands::client::RemoteArgs,
+    record: crate::commands::record::RecordArgs,
+) -> anyhow::Result<()> {
     let step = (args.instruction.clone(), args.proprio.clone(), args.images.clone());
     match remote.server.clone() {
         Some(url) => crate::commands::client::run(&args, &remote, &url)?,

@@ -46,7 +46,8 @@ impl Plot<'_> {
 
     pub fn svg(&self) -> String {
         let mut s = String::new();
-        let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" font-family="sans-serif" font-size="12">"#);
+        let _ =
+            writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" font-family="sans-serif" font-size="12">"#);
         let _ = writeln!(s, r##"<rect width="{W}" height="{H}" fill="#ffffff"/>"##);
         let _ = writeln!(s, r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{}</text>"#, W / 2.0, escape(self.title));
         self.axes(&mut s);
@@ -61,11 +62,19 @@ impl Plot<'_> {
 
     fn axes(&self, s: &mut String) {
         let (x0, x1, y0, y1) = (LEFT, W - RIGHT, self.y(0.0), self.y(1.0));
-        let _ = writeln!(s, r##"<g class="axes" stroke="#333333" fill="none"><line x1="{x0}" y1="{y0}" x2="{x1}" y2="{y0}"/><line x1="{x0}" y1="{y0}" x2="{x0}" y2="{y1}"/></g>"##);
+        let _ = writeln!(
+            s,
+            r##"<g class="axes" stroke="#333333" fill="none"><line x1="{x0}" y1="{y0}" x2="{x1}" y2="{y0}"/><line x1="{x0}" y1="{y0}" x2="{x0}" y2="{y1}"/></g>"##
+        );
         for i in 0..=5 {
             let u = i as f32 / 5.0;
             let y = self.y(u);
-            let _ = writeln!(s, r##"<line class="grid" x1="{x0}" y1="{y}" x2="{x1}" y2="{y}" stroke="#e5e5e5"/><text x="{}" y="{}" text-anchor="end">{u:.1}</text>"##, x0 - 6.0, y + 4.0);
+            let _ = writeln!(
+                s,
+                r##"<line class="grid" x1="{x0}" y1="{y}" x2="{x1}" y2="{y}" stroke="#e5e5e5"/><text x="{}" y="{}" text-anchor="end">{u:.1}</text>"##,
+                x0 - 6.0,
+                y + 4.0
+            );
         }
         // At most ~16 labels so deep stacks stay legible.
         let step = self.num_layers.div_ceil(16).max(1);
@@ -81,13 +90,23 @@ impl Plot<'_> {
         let color = PALETTE[i % PALETTE.len()];
         let pts: Vec<(usize, f32)> = t.layers.iter().filter_map(|l| Some((l.layer, l.entropy?))).collect();
         let path: Vec<String> = pts.iter().map(|(l, u)| format!("{:.1},{:.1}", self.x(*l), self.y(*u))).collect();
-        let _ = writeln!(s, r#"<g class="series" data-series="{i}"><polyline points="{}" fill="none" stroke="{color}" stroke-width="1.5" stroke-opacity="0.8"/>"#, path.join(" "));
+        let _ = writeln!(
+            s,
+            r#"<g class="series" data-series="{i}"><polyline points="{}" fill="none" stroke="{color}" stroke-width="1.5" stroke-opacity="0.8"/>"#,
+            path.join(" ")
+        );
         for (l, u) in pts {
             let (x, y) = (self.x(l), self.y(u));
             if self.triggers(l, u) {
-                let _ = writeln!(s, r#"<circle class="point triggered" data-layer="{l}" data-entropy="{u}" cx="{x:.1}" cy="{y:.1}" r="4.5" fill="{TRIGGER_COLOR}" stroke="{TRIGGER_COLOR}"/>"#);
+                let _ = writeln!(
+                    s,
+                    r#"<circle class="point triggered" data-layer="{l}" data-entropy="{u}" cx="{x:.1}" cy="{y:.1}" r="4.5" fill="{TRIGGER_COLOR}" stroke="{TRIGGER_COLOR}"/>"#
+                );
             } else {
-                let _ = writeln!(s, r##"<circle class="point" data-layer="{l}" data-entropy="{u}" cx="{x:.1}" cy="{y:.1}" r="3" fill="#ffffff" stroke="{color}"/>"##);
+                let _ = writeln!(
+                    s,
+                    r##"<circle class="point" data-layer="{l}" data-entropy="{u}" cx="{x:.1}" cy="{y:.1}" r="3" fill="#ffffff" stroke="{color}"/>"##
+                );
             }
         }
         s.push_str("</g>\n");
@@ -95,7 +114,12 @@ impl Plot<'_> {
 
     fn gamma_line(&self, s: &mut String) {
         let y = self.y(self.gamma);
-        let _ = writeln!(s, r##"<line class="gamma" data-gamma="{}" x1="{LEFT}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="{TRIGGER_COLOR}" stroke-dasharray="6 4" stroke-width="1.5"/>"##, self.gamma, W - RIGHT);
+        let _ = writeln!(
+            s,
+            r##"<line class="gamma" data-gamma="{}" x1="{LEFT}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="{TRIGGER_COLOR}" stroke-dasharray="6 4" stroke-width="1.5"/>"##,
+            self.gamma,
+            W - RIGHT
+        );
         let _ = writeln!(s, r#"<text x="{}" y="{:.1}" text-anchor="end" fill="{TRIGGER_COLOR}">γ = {}</text>"#, W - RIGHT - 4.0, y - 6.0, self.gamma);
     }
 

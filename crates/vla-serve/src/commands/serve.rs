@@ -12,12 +12,12 @@ use tokio::sync::watch;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
 
-use crate::config::Config;
-use crate::engine::{Engine, ModelState};
 use crate::api::grpc::pb::policy_service_server::PolicyServiceServer;
 use crate::api::grpc::{pb, GrpcService};
+use crate::config::Config;
 use crate::engine::metrics::Metrics;
 use crate::engine::service::App;
+use crate::engine::{Engine, ModelState};
 
 /// How long in-flight work may take to finish after SIGTERM before the process exits anyway.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(15);
@@ -120,10 +120,14 @@ async fn every_model_failed(engine: Arc<Engine>) -> String {
         if states.iter().any(|s| matches!(s, ModelState::Ready(_))) {
             return std::future::pending().await;
         }
-        let reasons: Vec<String> = states.iter().zip(engine.models()).filter_map(|(s, m)| match s {
-            ModelState::Failed(msg) => Some(format!("model `{}`: {msg}", m.name)),
-            _ => None,
-        }).collect();
+        let reasons: Vec<String> = states
+            .iter()
+            .zip(engine.models())
+            .filter_map(|(s, m)| match s {
+                ModelState::Failed(msg) => Some(format!("model `{}`: {msg}", m.name)),
+                _ => None,
+            })
+            .collect();
         if reasons.len() == states.len() {
             return reasons.join("; ");
         }

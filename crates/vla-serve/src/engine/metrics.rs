@@ -143,7 +143,14 @@ impl Metrics {
         let h = m.latency.get(&(model.to_string(), "total")).cloned().unwrap_or_else(|| Histogram::new(&LATENCY_BUCKETS));
         let cumulative = h.counts.iter().copied().chain([h.count]);
         let latency_counts = cumulative.scan(0, |prev, c| Some(c - std::mem::replace(prev, c))).collect();
-        Usage { samples: m.uaor_samples.get(model).copied().unwrap_or(0), injections, latency_bounds: h.bounds, latency_counts, latency_count: h.count, latency_sum: h.sum }
+        Usage {
+            samples: m.uaor_samples.get(model).copied().unwrap_or(0),
+            injections,
+            latency_bounds: h.bounds,
+            latency_counts,
+            latency_count: h.count,
+            latency_sum: h.sum,
+        }
     }
 
     /// The exposition text; `ready` lists each model's readiness.
@@ -170,7 +177,9 @@ impl Metrics {
         for ((model, reason), n) in &m.dropped {
             let _ = writeln!(out, "vla_dropped_total{{model=\"{}\",reason=\"{reason}\"}} {n}", escape(model));
         }
-        out.push_str("# HELP vla_unsafe_actions_total Action values clipped into the declared bounds, and chunks refused.\n# TYPE vla_unsafe_actions_total counter\n");
+        out.push_str(
+            "# HELP vla_unsafe_actions_total Action values clipped into the declared bounds, and chunks refused.\n# TYPE vla_unsafe_actions_total counter\n",
+        );
         for ((model, outcome), n) in &m.unsafe_actions {
             let _ = writeln!(out, "vla_unsafe_actions_total{{model=\"{}\",outcome=\"{outcome}\"}} {n}", escape(model));
         }

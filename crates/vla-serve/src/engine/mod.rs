@@ -20,8 +20,8 @@ use tokio::sync::oneshot;
 use vla_models::policies::{Observation, Policy, PolicyInfo, PredictOptions, Prediction};
 
 use crate::config::{Config, Limits, ModelConfig};
-use crate::error::{Code, ServeError, ServeResult};
 use crate::engine::metrics::Metrics;
+use crate::error::{Code, ServeError, ServeResult};
 
 /// Where a model is in its life.
 #[derive(Clone, Debug)]
@@ -43,11 +43,7 @@ pub struct BatchKey {
 
 impl BatchKey {
     fn of(obs: &Observation, opts: &PredictOptions) -> Self {
-        Self {
-            instruction: obs.instruction.clone(),
-            image_sizes: obs.images.iter().map(|im| (im.width, im.height)).collect(),
-            center_crop: opts.center_crop,
-        }
+        Self { instruction: obs.instruction.clone(), image_sizes: obs.images.iter().map(|im| (im.width, im.height)).collect(), center_crop: opts.center_crop }
     }
 }
 

@@ -9,6 +9,7 @@ use vla_models::policies::PolicyTrace;
 /// Traces kept per model for the live chart.
 const RECENT: usize = 24;
 
+/// The last few traces of each model, as `[(layer, entropy, injected)]` per forward.
 #[derive(Default)]
 pub struct Recent {
     traces: Mutex<BTreeMap<String, VecDeque<Value>>>,

@@ -7,9 +7,9 @@ use std::time::{Duration, Instant};
 use vla_models::policies::{PolicyInfo, Prediction};
 
 use crate::config::Limits;
+use crate::engine::metrics::Metrics;
 use crate::engine::{Engine, ModelHandle};
 use crate::error::{Code, ServeError, ServeResult};
-use crate::engine::metrics::Metrics;
 use crate::request::{decode, RequestInput};
 
 pub struct App {

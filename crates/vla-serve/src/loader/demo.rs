@@ -13,10 +13,7 @@ const DEMO_DIR: &str = "demo-openvla-oft-tiny-seed0";
 /// `$XDG_CACHE_HOME/vla-serve`, else `~/.cache/vla-serve`, else the temp dir.
 fn cache_root() -> PathBuf {
     let var = |n: &str| std::env::var_os(n).filter(|v| !v.is_empty()).map(PathBuf::from);
-    var("XDG_CACHE_HOME")
-        .or_else(|| var("HOME").map(|h| h.join(".cache")))
-        .unwrap_or_else(std::env::temp_dir)
-        .join("vla-serve")
+    var("XDG_CACHE_HOME").or_else(|| var("HOME").map(|h| h.join(".cache"))).unwrap_or_else(std::env::temp_dir).join("vla-serve")
 }
 
 /// The demo checkpoint directory, synthesized on first use.

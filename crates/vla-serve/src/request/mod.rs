@@ -28,8 +28,16 @@ pub enum ImageFormat {
 #[derive(Clone, Debug)]
 pub enum ImageInput {
     /// `None` = detect from the bytes.
-    Encoded { format: Option<ImageFormat>, data: Vec<u8> },
-    Raw { data: Vec<u8>, height: usize, width: usize, channels: usize },
+    Encoded {
+        format: Option<ImageFormat>,
+        data: Vec<u8>,
+    },
+    Raw {
+        data: Vec<u8>,
+        height: usize,
+        width: usize,
+        channels: usize,
+    },
 }
 
 /// A predict request before validation.
