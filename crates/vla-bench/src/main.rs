@@ -270,13 +270,15 @@ impl BenchArgs {
 struct Cli {
     #[command(flatten)]
     bench: BenchArgs,
+    #[command(flatten)]
+    kernels: vla_serve::commands::args::KernelArgs,
 }
 
 fn main() -> std::process::ExitCode {
     vla_serve::commands::init_process();
     counters::install();
     let cli = Cli::parse();
-    match run(cli.bench) {
+    match cli.kernels.select().and_then(|()| run(cli.bench)) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

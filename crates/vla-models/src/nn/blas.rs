@@ -43,18 +43,19 @@ pub struct Blas {
 
 static BLAS: OnceLock<Option<Blas>> = OnceLock::new();
 
-/// The library named by `VLA_SERVE_BLAS`, loaded on first use; `None` when unset or unloadable
+/// The library the chosen [`super::kernels::CpuKernels`] name (`--blas`, default
+/// `VLA_SERVE_BLAS`), loaded on first use; `None` when none is named or it cannot be loaded
 /// (logged once).
 pub fn get() -> Option<&'static Blas> {
     BLAS.get_or_init(|| {
-        let path = std::env::var("VLA_SERVE_BLAS").ok().filter(|p| !p.is_empty())?;
+        let path = super::kernels::chosen().blas.as_deref()?.to_str()?.to_string();
         match Blas::load(&path) {
             Ok(b) => {
                 tracing::info!(library = %path, bf16 = b.has_bf16(), "CPU matmuls use the system BLAS");
                 Some(b)
             }
             Err(e) => {
-                tracing::warn!(library = %path, error = %e, "VLA_SERVE_BLAS could not be loaded; using candle's GEMM");
+                tracing::warn!(library = %path, error = %e, "the BLAS could not be loaded; using candle's GEMM");
                 None
             }
         }

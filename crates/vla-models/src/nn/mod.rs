@@ -4,6 +4,7 @@
 pub mod attention;
 pub mod blas;
 pub mod fused;
+pub mod kernels;
 pub mod panels;
 pub mod simd;
 
@@ -60,14 +61,20 @@ enum Inner {
     },
 }
 
-/// Which weights go into panels without a BLAS: `VLA_SERVE_PANELS=off` none, `head` the LM
-/// head only, anything else (the default) every f32 Linear loaded from a checkpoint. Off or
-/// on, answers differ only by f32 rounding; the switch is there to measure the panels.
+/// Fixes the process's CPU kernels ([`kernels::select`]) and loads the BLAS they name; call
+/// it before starting worker threads (loading a BLAS may set its threading environment).
+pub fn select_kernels(k: kernels::CpuKernels) -> std::result::Result<(), String> {
+    kernels::select(k)?;
+    blas::get();
+    Ok(())
+}
+
+/// Whether the chosen [`kernels::Panels`] cover weights of this kind (`head`: the LM head).
 fn panels_enabled(head: bool) -> bool {
-    match std::env::var("VLA_SERVE_PANELS").as_deref() {
-        Ok("off" | "0") => false,
-        Ok("head") => head,
-        _ => true,
+    match kernels::chosen().panels {
+        kernels::Panels::Off => false,
+        kernels::Panels::Head => head,
+        kernels::Panels::All => true,
     }
 }
 

@@ -31,6 +31,8 @@ pub struct LoadChoices {
     /// Opt-in approximation: UaOR's logit lens through an LM-head copy in this dtype.
     pub lens_dtype: Option<DType>,
     pub device: Device,
+    /// The process's CPU kernels (checked against any earlier load's; see [`crate::nn::kernels`]).
+    pub kernels: crate::nn::kernels::CpuKernels,
 }
 
 /// The family key of a checkpoint: its `model_type`, `cogact` for CogACT's config (which has
@@ -58,8 +60,8 @@ fn model_type(dir: &Path) -> Result<String> {
 /// Resolves `spec` (a directory or `hf://org/repo[@revision]`), loads the policy its
 /// `config.json` names, and applies the choices every family shares (the lens dtype).
 pub fn load(spec: &str, choices: &LoadChoices) -> Result<Box<dyn Policy>> {
+    crate::nn::select_kernels(choices.kernels.clone()).map_err(|message| Error::InvalidInput { field: "kernels".into(), message })?;
     let mut policy = load_family(spec, choices)?;
-    tracing::debug!(dtype = ?choices.dtype, cpu_f32_kernel = %crate::nn::f32_kernel(), "policy loaded");
     if let Some(dtype) = choices.lens_dtype {
         policy.decoder_mut().set_lens_dtype(dtype)?;
         tracing::info!(?dtype, "UaOR's logit lens reads a lower-precision copy of the LM head (approximate)");
@@ -166,6 +168,7 @@ mod tests {
             action_model_type: None,
             lens_dtype: None,
             device: Device::Cpu,
+            kernels: crate::nn::kernels::chosen().clone(),
         };
         let spec = dir.to_str().unwrap();
         let e = load(spec, &choices).err().unwrap();

@@ -1,6 +1,7 @@
 //! Flags several commands share, and their one conversion into the request types.
 
 use clap::{Args, ValueEnum};
+use vla_models::nn::kernels::{CpuKernels, Panels};
 
 use crate::request::overrides::{TriggerName, UaorOverrides};
 
@@ -39,5 +40,30 @@ impl From<&UaorArgs> for UaorOverrides {
             random_rate: a.random_rate,
             ..Default::default()
         }
+    }
+}
+
+/// The CPU kernels, chosen once for the process at this edge (every command takes them).
+#[derive(Args, Clone, Debug)]
+pub struct KernelArgs {
+    /// Which CPU f32 weights go into our panels kernel: `all`, `head` (the LM head only) or
+    /// `off` (candle's GEMM). Answers differ only by f32 rounding.
+    #[arg(long, global = true, env = "VLA_SERVE_PANELS", default_value = "all", value_parser = parse_panels)]
+    pub panels: Panels,
+    /// A `cblas_sgemm` library (Intel MKL's `libmkl_rt.so.3`, OpenBLAS) for every CPU `Linear`
+    /// and the attention core, instead of ours and candle's.
+    #[arg(long, global = true, env = "VLA_SERVE_BLAS")]
+    pub blas: Option<std::path::PathBuf>,
+}
+
+fn parse_panels(s: &str) -> Result<Panels, String> {
+    s.parse()
+}
+
+impl KernelArgs {
+    /// Fixes the choice for the process; before any model loads or worker thread starts.
+    pub fn select(&self) -> anyhow::Result<()> {
+        let blas = self.blas.clone().filter(|p| !p.as_os_str().is_empty());
+        vla_models::nn::select_kernels(CpuKernels { panels: self.panels, blas }).map_err(anyhow::Error::msg)
     }
 }

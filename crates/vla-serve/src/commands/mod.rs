@@ -18,6 +18,8 @@ use clap::{Parser, Subcommand};
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
+    #[command(flatten)]
+    kernels: crate::commands::args::KernelArgs,
 }
 
 // Parsed once per process: variant sizes do not matter.
@@ -48,6 +50,7 @@ enum Command {
 
 impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
+        self.kernels.select()?;
         match self.command {
             Command::Synth(a) => crate::commands::synth::run(a),
             Command::Predict { args, remote, record } => predict(args, remote, record),
@@ -78,15 +81,14 @@ fn predict(
 }
 
 /// Process set-up every binary of the project shares (`vla-serve`, `vla-bench`): the
-/// allocator's tuning, `tracing` to stderr (`RUST_LOG`, default `info`), and the opt-in BLAS
-/// loaded before any worker thread (loading one may set its threading environment).
+/// allocator's tuning and `tracing` to stderr (`RUST_LOG`, default `info`). The CPU kernels
+/// are chosen after the flags are parsed ([`args::KernelArgs::select`]).
 pub fn init_process() {
     tune_allocator();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
-    vla_models::nn::blas::get();
 }
 
 /// glibc returns freed memory above 128 KiB to the kernel at once; a forward frees and

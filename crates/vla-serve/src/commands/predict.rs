@@ -111,6 +111,7 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         action_model_type: a.action_model_type.clone(),
         lens_dtype: a.lens_dtype.map(|d| d.dtype()),
         device: candle_core::Device::Cpu,
+        kernels: vla_models::nn::kernels::chosen().clone(),
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;
     let policy = load_policy(checkpoint, &choices)?;

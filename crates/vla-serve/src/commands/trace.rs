@@ -99,6 +99,7 @@ fn policy(a: &TraceArgs, num_images: usize) -> anyhow::Result<(Box<dyn Policy>, 
         action_model_type: None,
         lens_dtype: None,
         device: candle_core::Device::Cpu,
+        kernels: vla_models::nn::kernels::chosen().clone(),
     };
     let policy = load_policy(spec, &choices)?;
     let (base, family) = (policy.info().default_uaor.clone().unwrap_or_default(), policy.info().family.clone());

@@ -36,6 +36,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         action_model_type: cfg.action_model_type.clone(),
         lens_dtype: cfg.lens_dtype.map(|d| d.dtype()),
         device,
+        kernels: vla_models::nn::kernels::chosen().clone(),
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
     let policy = load_policy(spec, &choices)?;
