@@ -35,6 +35,26 @@ pub struct LoadChoices {
     pub kernels: crate::nn::kernels::CpuKernels,
 }
 
+impl LoadChoices {
+    /// Every choice at its default, on the CPU in `dtype`, under the process's chosen kernels.
+    pub fn cpu(dtype: DType) -> Self {
+        Self {
+            dtype,
+            unnorm_key: None,
+            num_images: None,
+            center_crop: None,
+            default_uaor: None,
+            libero_gripper: false,
+            statistics: None,
+            tokenizer: None,
+            action_model_type: None,
+            lens_dtype: None,
+            device: Device::Cpu,
+            kernels: crate::nn::kernels::chosen().clone(),
+        }
+    }
+}
+
 /// The family key of a checkpoint: its `model_type`, `cogact` for CogACT's config (which has
 /// none but a `vla` recipe object), `pi0` for openpi's converter config (none either,
 /// but `paligemma_variant`) or LeRobot's (`"type": "pi0"`).
@@ -156,20 +176,7 @@ mod tests {
     #[test]
     fn an_unknown_family_is_a_typed_error_naming_the_directory() {
         let dir = dir_with(r#"{"model_type": "bert"}"#);
-        let choices = LoadChoices {
-            dtype: DType::F32,
-            unnorm_key: None,
-            num_images: None,
-            center_crop: None,
-            default_uaor: None,
-            libero_gripper: false,
-            statistics: None,
-            tokenizer: None,
-            action_model_type: None,
-            lens_dtype: None,
-            device: Device::Cpu,
-            kernels: crate::nn::kernels::chosen().clone(),
-        };
+        let choices = LoadChoices::cpu(DType::F32);
         let spec = dir.to_str().unwrap();
         let e = load(spec, &choices).err().unwrap();
         assert!(matches!(&e, Error::Checkpoint { path, .. } if path == &dir), "{e}");

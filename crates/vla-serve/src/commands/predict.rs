@@ -99,10 +99,8 @@ impl PredictArgs {
 
 pub fn run(a: PredictArgs) -> anyhow::Result<()> {
     let choices = LoadChoices {
-        dtype: a.dtype.dtype(),
         unnorm_key: a.unnorm_key.clone(),
         num_images: Some(a.images.len()).filter(|n| *n > 0),
-        center_crop: None,
         // A config without a `uaor` table gives the same.
         default_uaor: UaorOverrides::default().model_defaults()?,
         libero_gripper: a.libero_gripper,
@@ -110,8 +108,7 @@ pub fn run(a: PredictArgs) -> anyhow::Result<()> {
         tokenizer: a.tokenizer.clone(),
         action_model_type: a.action_model_type.clone(),
         lens_dtype: a.lens_dtype.map(|d| d.dtype()),
-        device: candle_core::Device::Cpu,
-        kernels: vla_models::nn::kernels::chosen().clone(),
+        ..LoadChoices::cpu(a.dtype.dtype())
     };
     let checkpoint = a.checkpoint.as_deref().context("--checkpoint is required")?;
     let policy = load_policy(checkpoint, &choices)?;

@@ -87,20 +87,7 @@ fn policy(a: &TraceArgs, num_images: usize) -> anyhow::Result<(Box<dyn Policy>, 
         return Ok((policy, crate::commands::calibrate::base_params(&model)?, name.clone()));
     }
     let spec = a.checkpoint.as_deref().context("give --checkpoint, or --config and --model")?;
-    let choices = LoadChoices {
-        dtype: candle_core::DType::F32,
-        unnorm_key: None,
-        num_images: Some(num_images).filter(|n| *n > 0),
-        center_crop: None,
-        default_uaor: None,
-        libero_gripper: false,
-        statistics: None,
-        tokenizer: None,
-        action_model_type: None,
-        lens_dtype: None,
-        device: candle_core::Device::Cpu,
-        kernels: vla_models::nn::kernels::chosen().clone(),
-    };
+    let choices = LoadChoices { num_images: Some(num_images).filter(|n| *n > 0), ..LoadChoices::cpu(candle_core::DType::F32) };
     let policy = load_policy(spec, &choices)?;
     let (base, family) = (policy.info().default_uaor.clone().unwrap_or_default(), policy.info().family.clone());
     Ok((policy, base, family))
