@@ -216,11 +216,14 @@ fn pil_pass(src: &[u8], (w, h): (usize, usize), taps: &[(usize, Vec<i64>)], hori
     out
 }
 
-/// The two separable passes, each rounded to u8, in the given order; a pass whose size does
-/// not change is skipped.
-fn resize_pil(img: &RgbImage, out_w: usize, out_h: usize, filter: PilFilter, vertical_first: bool) -> RgbImage {
+/// `Image.resize((w, h), filter)` on RGB, bit-exact with Pillow 13: two separable passes, each
+/// rounded to u8, the vertical one first when the width grows and the height shrinks, else the
+/// horizontal one (measured: the order changes the rounding; `tools/reference/pil_fixtures.py`
+/// pins both orders); a pass whose size does not change is skipped.
+pub fn pil_resize(img: &RgbImage, out_w: usize, out_h: usize, filter: PilFilter) -> RgbImage {
     let (mut w, mut h) = (img.width, img.height);
     let mut data = img.data.clone();
+    let vertical_first = out_w > w && out_h < h;
     let order = if vertical_first { [false, true] } else { [true, false] };
     for horizontal in order {
         match horizontal {
@@ -238,25 +241,15 @@ fn resize_pil(img: &RgbImage, out_w: usize, out_h: usize, filter: PilFilter, ver
     RgbImage { width: out_w, height: out_h, data }
 }
 
-/// `Image.resize((w, h), filter)` on RGB, bit-exact with Pillow 13, which runs the vertical
-/// pass first when the width grows and the height shrinks (measured: the order changes the
-/// rounding), else the horizontal one (LLaVA-VLA's canvas).
-pub fn pil_resize(img: &RgbImage, w: usize, h: usize, filter: PilFilter) -> RgbImage {
-    resize_pil(img, w, h, filter, w > img.width && h < img.height)
-}
-
 /// Pillow's `Image.resize(..., BICUBIC)` on an RGB image (what torchvision's `Resize` does to
-/// a PIL image, CogACT), horizontal pass first whatever the sizes: as checked against Pillow
-/// on shrinking inputs. Unlike [`pil_resize`] it keeps that order when the width grows and
-/// the height shrinks (an open question: which order CogACT's reference takes there).
+/// a PIL image: CogACT).
 pub fn resize_bicubic_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
-    resize_pil(img, out_w, out_h, PilFilter::Bicubic, false)
+    pil_resize(img, out_w, out_h, PilFilter::Bicubic)
 }
 
-/// As [`resize_bicubic_pil`] with Pillow's `BILINEAR` filter (π0's resize-with-pad, whose
-/// sides scale alike, so the pass order never matters there).
+/// Pillow's `Image.resize(..., BILINEAR)` on an RGB image (π0's resize-with-pad).
 pub fn resize_bilinear_pil(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
-    resize_pil(img, out_w, out_h, PilFilter::Bilinear, false)
+    pil_resize(img, out_w, out_h, PilFilter::Bilinear)
 }
 
 /// openpi's `resize_with_pad` on uint8 images: keep the aspect ratio (sides truncated), Pillow
