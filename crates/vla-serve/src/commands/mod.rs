@@ -19,7 +19,7 @@ pub struct Cli {
     #[command(subcommand)]
     command: Command,
     #[command(flatten)]
-    kernels: crate::commands::args::KernelArgs,
+    kernels: args::KernelArgs,
 }
 
 // Parsed once per process: variant sizes do not matter.
@@ -27,54 +27,50 @@ pub struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Write a seeded random checkpoint in a family's official layout.
-    Synth(crate::commands::synth::SynthArgs),
+    Synth(synth::SynthArgs),
     /// Predict one action chunk offline from a checkpoint directory, or from a running
     /// server with `--server URL`.
     Predict {
         #[command(flatten)]
-        args: crate::commands::predict::PredictArgs,
+        args: predict::PredictArgs,
         #[command(flatten)]
-        remote: crate::commands::client::RemoteArgs,
+        remote: client::RemoteArgs,
         #[command(flatten)]
-        record: crate::commands::record::RecordArgs,
+        record: record::RecordArgs,
     },
     /// Serve policies over REST and gRPC (no arguments: the built-in demo policy).
-    Serve(crate::commands::serve::ServeArgs),
+    Serve(serve::ServeArgs),
     /// Write a CogACT `.pt` checkpoint once as mmap-able sharded safetensors.
-    Convert(crate::commands::convert::ConvertArgs),
+    Convert(convert::ConvertArgs),
     /// Propose γ for a target trigger rate from recorded observations; writes a config copy.
-    Calibrate(crate::commands::calibrate::CalibrateArgs),
+    Calibrate(calibrate::CalibrateArgs),
     /// Plot the layer-wise Action Entropy curves (SVG) with the γ line and triggering layers.
-    Trace(crate::commands::trace::TraceArgs),
+    Trace(trace::TraceArgs),
 }
 
 impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         self.kernels.select()?;
         match self.command {
-            Command::Synth(a) => crate::commands::synth::run(a),
+            Command::Synth(a) => synth::run(a),
             Command::Predict { args, remote, record } => predict(args, remote, record),
-            Command::Serve(a) => crate::commands::serve::run(a),
-            Command::Convert(a) => crate::commands::convert::run(a),
-            Command::Calibrate(a) => crate::commands::calibrate::run(a),
-            Command::Trace(a) => crate::commands::trace::run(a),
+            Command::Serve(a) => serve::run(a),
+            Command::Convert(a) => convert::run(a),
+            Command::Calibrate(a) => calibrate::run(a),
+            Command::Trace(a) => trace::run(a),
         }
     }
 }
 
 /// `predict`, then `--record`: only observations that got an answer are kept.
-fn predict(
-    args: crate::commands::predict::PredictArgs,
-    remote: crate::commands::client::RemoteArgs,
-    record: crate::commands::record::RecordArgs,
-) -> anyhow::Result<()> {
+fn predict(args: predict::PredictArgs, remote: client::RemoteArgs, record: record::RecordArgs) -> anyhow::Result<()> {
     let step = (args.instruction.clone(), args.proprio.clone(), args.images.clone());
     match remote.server.clone() {
-        Some(url) => crate::commands::client::run(&args, &remote, &url)?,
-        None => crate::commands::predict::run(args)?,
+        Some(url) => client::run(&args, &remote, &url)?,
+        None => predict::run(args)?,
     }
     if let Some(dir) = &record.record {
-        let at = crate::commands::record::append(dir, &step.0, step.1.as_deref(), &step.2)?;
+        let at = record::append(dir, &step.0, step.1.as_deref(), &step.2)?;
         tracing::info!(step = %at.display(), "recorded the observation");
     }
     Ok(())
