@@ -153,6 +153,31 @@ fn index_entry_not_in_its_shard_is_reported() -> Result<()> {
     Ok(())
 }
 
+/// An index may name only files inside its checkpoint: a `..`, an absolute path or a symlink
+/// leading out is refused naming the entry, and nothing of the outside file is read or quoted.
+#[test]
+fn index_entries_outside_the_checkpoint_are_refused() -> Result<()> {
+    let outside = tmpdir("outside");
+    std::fs::write(outside.join("secret.safetensors"), "SECRET-CONTENT-0123456789")?;
+    let escape = format!("../{}/secret.safetensors", outside.file_name().and_then(|n| n.to_str()).unwrap_or_default());
+    let absolute = outside.join("secret.safetensors").display().to_string();
+    for (tag, entry) in [("dotdot", escape.as_str()), ("absolute", absolute.as_str()), ("symlink", "link.safetensors")] {
+        let dir = tmpdir(&format!("escape-{tag}"));
+        write_sharded(&dir)?;
+        #[cfg(unix)]
+        std::os::unix::fs::symlink(outside.join("secret.safetensors"), dir.join("link.safetensors"))?;
+        let index_path = dir.join("model.safetensors.index.json");
+        let mut index: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&index_path)?)?;
+        index["weight_map"]["head.bias"] = entry.into();
+        std::fs::write(&index_path, index.to_string())?;
+        let (path, message) = checkpoint_err(Weights::open(&dir).unwrap_err());
+        assert_eq!(path, dir, "{tag}");
+        assert!(message.contains(&format!("`{entry}`")), "{tag}: {message}");
+        assert!(!message.contains("SECRET") && !message.contains("header"), "{tag}: {message}");
+    }
+    Ok(())
+}
+
 #[test]
 fn no_weights_in_dir() {
     let dir = tmpdir("empty");

@@ -22,6 +22,33 @@ use crate::{Error, Result};
 
 /// The single-file name.
 pub const SINGLE_FILE: &str = "model.safetensors";
+/// `dir/name` for a file that `source` (an index) names, only if it stays inside `dir`: a
+/// relative path of plain components that, symlinks resolved, still lies under `dir`. An
+/// untrusted checkpoint (`hf://` from anyone) must not make the loader read other files, and
+/// the error names the entry, not what lies outside.
+pub(crate) fn inside(dir: &Path, name: &str, source: &Path) -> Result<PathBuf> {
+    use std::path::Component;
+    let refuse = |why: &str| Error::Checkpoint {
+        path: dir.to_path_buf(),
+        message: format!(
+            "{} names `{name}`, which {why}",
+            source.file_name().map_or_else(|| source.display().to_string(), |f| f.to_string_lossy().into_owned())
+        ),
+    };
+    let plain = Path::new(name).components().all(|c| matches!(c, Component::Normal(_)));
+    if name.is_empty() || !plain {
+        return Err(refuse("is not a relative path inside the checkpoint directory"));
+    }
+    let path = dir.join(name);
+    // A missing file is the caller's error to report; one that exists must resolve inside.
+    if let (Ok(real), Ok(root)) = (path.canonicalize(), dir.canonicalize()) {
+        if !real.starts_with(&root) {
+            return Err(refuse("leads out of the checkpoint directory"));
+        }
+    }
+    Ok(path)
+}
+
 /// The shard index (`{"weight_map": {tensor: shard file}}`).
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
 
@@ -101,7 +128,7 @@ impl Weights {
         names.dedup();
         let mut files = Vec::with_capacity(names.len());
         for name in &names {
-            let path = dir.join(name);
+            let path = inside(&dir, name, index_path)?;
             if !path.is_file() {
                 return Err(Error::Checkpoint { path, message: format!("shard named by {} is missing", index_path.display()) });
             }
