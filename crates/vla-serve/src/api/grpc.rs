@@ -148,6 +148,10 @@ fn overrides(u: pb::UaorOverrides) -> ServeResult<UaorOverrides> {
     })
 }
 
+fn wire_window([start, end]: [usize; 2]) -> pb::LayerWindow {
+    pb::LayerWindow { start: start as u32, end: end as u32 }
+}
+
 /// The overrides as the wire carries them (the client's side of [`overrides`]).
 fn wire_overrides(u: &UaorOverrides) -> pb::UaorOverrides {
     pb::UaorOverrides {
@@ -161,7 +165,7 @@ fn wire_overrides(u: &UaorOverrides) -> pb::UaorOverrides {
         extractor: u.extractor.map(|e| wire_extractor(e) as i32),
         phi: u.phi.map(|p| wire_phi(p) as i32),
         rescale: u.rescale,
-        window: u.window.map(|[start, end]| pb::LayerWindow { start: start as u32, end: end as u32 }),
+        window: u.window.map(wire_window),
         latch: u.latch,
         location: u.location.map(|l| wire_location(l) as i32),
         memory: u.memory.map(|m| pb::MemoryPartsOverride { vision: m.vision, proprio: m.proprio, instruction: m.instruction }),
@@ -274,37 +278,24 @@ pub fn chunk(a: &Answer, timestep: u64, timestamp: f64) -> pb::ActionChunk {
 
 fn params(p: Option<&uaor::Params>) -> pb::UaorParams {
     let Some(p) = p else { return pb::UaorParams { enabled: false, ..Default::default() } };
-    let (trigger, random_rate, random_seed) = match p.trigger {
-        uaor::Trigger::Entropy => (pb::Trigger::Entropy, 0.0, 0),
-        uaor::Trigger::All => (pb::Trigger::All, 0.0, 0),
-        uaor::Trigger::None => (pb::Trigger::None, 0.0, 0),
-        uaor::Trigger::Random { rate, seed } => (pb::Trigger::Random, rate, seed),
+    let (random_rate, random_seed) = match p.trigger {
+        uaor::Trigger::Random { rate, seed } => (rate, seed),
+        _ => (0.0, 0),
     };
     pb::UaorParams {
         enabled: true,
         gamma: p.gamma,
         alpha: p.alpha,
         top_k: p.top_k as u32,
-        trigger: trigger as i32,
+        trigger: wire_trigger(p.trigger.into()) as i32,
         random_rate,
         random_seed,
-        extractor: match p.extractor {
-            uaor::Extractor::Retrieval => pb::Extractor::Retrieval,
-            uaor::Extractor::MeanPool => pb::Extractor::MeanPool,
-        } as i32,
-        phi: match p.phi {
-            uaor::Phi::Identity => pb::Phi::Identity,
-            uaor::Phi::Silu => pb::Phi::Silu,
-        } as i32,
+        extractor: wire_extractor(p.extractor) as i32,
+        phi: wire_phi(p.phi) as i32,
         rescale: p.rescale,
-        window: p.window.map(|[start, end]| pb::LayerWindow { start: start as u32, end: end as u32 }),
+        window: p.window.map(wire_window),
         latch: p.latch,
-        location: match p.location {
-            uaor::Location::NextFfn => pb::Location::NextFfn,
-            uaor::Location::CurrentFfn => pb::Location::CurrentFfn,
-            uaor::Location::NextAttn => pb::Location::NextAttn,
-            uaor::Location::CurrentAttn => pb::Location::CurrentAttn,
-        } as i32,
+        location: wire_location(p.location) as i32,
         memory_vision: p.memory.vision,
         memory_proprio: p.memory.proprio,
         memory_instruction: p.memory.instruction,
