@@ -51,7 +51,7 @@ fn a_bad_config_fails_at_start_naming_file_key_and_reason() {
 async fn plain_serve_starts_the_demo_on_the_default_ports() {
     let free = |port| std::net::TcpListener::bind(("127.0.0.1", port)).is_ok();
     if !free(8000) || !free(50051) {
-        eprintln!("notice: 127.0.0.1:8000 or :50051 is taken; skipping the default-ports test");
+        vla_testkit::skip("serve on the default ports", "127.0.0.1:8000 or :50051 is taken", vla_testkit::Missing::Environment);
         return;
     }
     bounded(async {

@@ -8,13 +8,14 @@ use std::process::Command;
 
 use common::{bounded, post, predict_body, Server};
 use serde_json::{json, Value};
+use vla_testkit::{skip, Missing};
 
 const CHROMIUM: &str = "/usr/bin/chromium";
 
 fn have_chromium() -> bool {
     let ok = Path::new(CHROMIUM).exists();
     if !ok {
-        eprintln!("notice: {CHROMIUM} not found (apt-get install chromium); skipping the browser check");
+        skip("dashboard browser test", &format!("{CHROMIUM} not installed (apt-get install chromium)"), Missing::Installable);
     }
     ok
 }
@@ -92,6 +93,9 @@ async fn stats_report_traces_injections_latency_and_defaults() {
         let m = &v["models"][0];
         assert_eq!((m["name"].as_str(), m["state"].as_str()), (Some("demo"), Some("ready")));
         assert_eq!(m["uaor"], json!({"enabled": true, "gamma": 0.8, "alpha": 0.05, "trigger": "entropy", "window": [0, 2]}), "{m}");
+        // One source for the window: /v1/models reports the same one, not `null`.
+        let models: Value = client.get(format!("{}/v1/models", s.rest)).send().await.unwrap().json().await.unwrap();
+        assert_eq!(models["models"][0]["info"]["default_uaor"]["window"], json!([0, 2]), "{models}");
         assert_eq!(m["samples"], 2);
         assert_eq!(m["injections"], json!([0, 2, 2, 2]));
         assert_eq!(m["recent"].as_array().unwrap().len(), 2);

@@ -163,6 +163,8 @@ fn a_truncated_or_corrupt_checkpoint_fails_start_up_naming_the_file() {
         let (status, err) = run_until_exit(&model_toml("broken", &dir));
         assert!(!status.success(), "{name}: exit {status:?}");
         assert!(err.contains("no model could be loaded") && err.contains("model `broken`"), "{name}: {err}");
+        let exit_line = err.lines().find(|l| l.contains("no model could be loaded")).unwrap_or_default();
+        assert_eq!(exit_line.matches("model `broken`").count(), 1, "{name}: the model is named once: {exit_line}");
         assert!(err.contains(&file.display().to_string()) || err.contains(name), "{name}: the error does not name the file:\n{err}");
     }
 }

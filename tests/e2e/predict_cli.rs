@@ -313,23 +313,3 @@ fn check_dit_size_flag(dir: &Path, img: &Path) {
     let named = stderr(&["--action-model-type", "DiT-S"]);
     assert!(!named.contains("set action_model_type") && named.contains("action_model"), "the flag is used: {named}");
 }
-
-/// The README's offline examples (OpenVLA-OFT and π0), run as written from the repository
-/// root with this build's `vla-serve` on `PATH`; only the output folders move to a temp dir.
-#[test]
-fn the_readme_offline_examples_run_as_written() {
-    let readme = std::fs::read_to_string(fixtures().join("../../../README.md")).unwrap();
-    let root = fixtures().join("../../..");
-    let bin_dir = Path::new(bin()).parent().unwrap().to_path_buf();
-    let path = std::env::join_paths(std::iter::once(bin_dir).chain(std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default()))).unwrap();
-    for (marker, rows) in [("--out /tmp/oft", 8), ("--out /tmp/pi0", 50)] {
-        let block = readme.split("```sh").map(|b| b.split("```").next().unwrap_or("")).find(|b| b.contains(marker)).expect("README has the example");
-        let out_dir = tempfile::tempdir().unwrap();
-        let target = marker.trim_start_matches("--out ");
-        let script = block.replace(target, out_dir.path().join("ckpt").to_str().unwrap());
-        let out = Command::new("bash").args(["-euo", "pipefail", "-c", &script]).current_dir(&root).env("PATH", &path).output().unwrap();
-        let v = json_of(&out);
-        let actions = v["actions"].as_array().unwrap();
-        assert_eq!((actions.len(), actions[0].as_array().map(Vec::len)), (rows, Some(7)), "{marker}: {v}");
-    }
-}

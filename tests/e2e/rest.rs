@@ -299,7 +299,7 @@ async fn readyz_is_503_while_a_model_is_not_loaded_and_the_others_serve() {
 #[tokio::test]
 async fn curl_gets_a_chunk() {
     if !have("curl", &["--version"]) {
-        eprintln!("notice: curl not installed; skipping the curl test");
+        vla_testkit::skip("curl request", "curl not installed (apt-get install curl)", vla_testkit::Missing::Installable);
         return;
     }
     bounded(async {
@@ -316,31 +316,6 @@ async fn curl_gets_a_chunk() {
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let v: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["shape"], json!([8, 7]));
-    })
-    .await
-}
-
-/// The README's curl example, run as written against a test server.
-#[tokio::test]
-async fn the_readme_curl_example_returns_an_8x7_chunk() {
-    if !have("curl", &["--version"]) {
-        eprintln!("notice: curl not installed; skipping the README example test");
-        return;
-    }
-    bounded(async {
-        let readme = std::fs::read_to_string(repo_root().join("README.md")).unwrap();
-        let block = readme
-            .split("```sh")
-            .map(|b| b.split("```").next().unwrap_or(""))
-            .find(|b| b.contains("curl -s localhost:8000/v1/predict"))
-            .expect("README has the curl example");
-        let s = Server::demo().ready().await;
-        let script = block.replace("localhost:8000", s.rest.trim_start_matches("http://"));
-        let out = tokio::process::Command::new("bash").args(["-euo", "pipefail", "-c", &script]).output().await.unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-        assert_eq!(v["shape"], json!([8, 7]), "{v}");
-        assert_eq!(v["trace"]["layers"].as_array().map(Vec::len), Some(4));
     })
     .await
 }

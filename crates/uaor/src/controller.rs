@@ -18,11 +18,16 @@ pub struct SampleRequest {
     pub trace: bool,
 }
 
-/// One layer of a trace: its Action Entropy and whether its own sub-layer was injected.
+/// One layer of a trace. A decision taken at one layer acts on a later one (the next layer for
+/// the paper's `next_ffn`): `triggered` says this layer's decision fired, `injected` that the
+/// memory was blended into this layer's own sub-layer.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LayerTrace {
     pub layer: usize,
     pub entropy: Option<f32>,
+    /// This layer's decision fired: its injection lands at `layer + location offset`.
+    #[serde(default)]
+    pub triggered: bool,
     pub injected: bool,
 }
 
@@ -37,6 +42,8 @@ struct SampleState {
     window: (usize, usize),
     /// `marked[t]`: layer `t` receives the injection.
     marked: Vec<bool>,
+    /// `triggered[t]`: layer `t`'s decision fired.
+    triggered: Vec<bool>,
     entropy: Vec<Option<f32>>,
     fired: bool,
 }
@@ -47,7 +54,7 @@ impl SampleState {
             p.validate_for(num_layers)?;
         }
         let window = req.params.as_ref().map_or((0, 0), |p| p.window_for(num_layers));
-        let mut state = Self { params: req.params, trace: req.trace, window, marked: vec![false; num_layers], entropy: vec![None; num_layers], fired: false };
+        let mut state = Self { params: req.params, trace: req.trace, window, marked: vec![false; num_layers], triggered: vec![false; num_layers], entropy: vec![None; num_layers], fired: false };
         state.plan_fixed_triggers(num_layers);
         Ok(state)
     }
@@ -75,8 +82,7 @@ impl SampleState {
                 _ => false,
             };
             if fire {
-                self.marked[layer + p.location.offset()] = true;
-                self.fired = true;
+                self.fire(layer, p.location.offset());
             }
         }
     }
@@ -100,14 +106,19 @@ impl SampleState {
             return false;
         }
         let offset = self.params.as_ref().map_or(1, |p| p.location.offset());
+        self.fire(layer, offset);
+        offset == 0
+    }
+
+    fn fire(&mut self, layer: usize, offset: usize) {
+        self.triggered[layer] = true;
         self.marked[layer + offset] = true;
         self.fired = true;
-        offset == 0
     }
 
     fn trace(&self) -> Option<Trace> {
         self.trace
-            .then(|| Trace { layers: (0..self.marked.len()).map(|l| LayerTrace { layer: l, entropy: self.entropy[l], injected: self.marked[l] }).collect() })
+            .then(|| Trace { layers: (0..self.marked.len()).map(|l| LayerTrace { layer: l, entropy: self.entropy[l], triggered: self.triggered[l], injected: self.marked[l] }).collect() })
     }
 }
 
@@ -202,6 +213,26 @@ mod tests {
         assert_eq!(inj, vec![false, false, true, false, true]);
         let t = c.traces()[0].clone().unwrap();
         assert_eq!(t.layers[0].entropy, Some(0.5));
+        Ok(())
+    }
+
+    /// `triggered` marks the deciding layer, `injected` the layer its injection lands in.
+    #[test]
+    fn triggered_marks_the_deciding_layer_and_injected_its_target() -> Result<()> {
+        let triggered = |c: &Controller| -> Vec<bool> { c.traces()[0].as_ref().unwrap().layers.iter().map(|l| l.triggered).collect() };
+        let p = Params { gamma: 0.5, ..Params::default() };
+        let mut c = Controller::new(5, vec![req(p.clone())])?;
+        // u_4 > gamma but layer 4 has no next layer: it does not decide, so nothing fires.
+        assert_eq!(run(&mut c, &[0.5, 0.51, 0.1, 0.9, 0.99]), vec![false, false, true, false, true]);
+        assert_eq!(triggered(&c), vec![false, true, false, true, false]);
+        let here = Params { location: Location::CurrentFfn, ..p };
+        let mut c = Controller::new(4, vec![req(here)])?;
+        assert_eq!(run(&mut c, &[0.9, 0.1, 0.7, 0.2]), vec![true, false, true, false]);
+        assert_eq!(triggered(&c), vec![true, false, true, false]);
+        let all = Params { trigger: Trigger::All, window: Some([1, 2]), ..Params::default() };
+        let mut c = Controller::new(5, vec![req(all)])?;
+        run(&mut c, &[0.0; 5]);
+        assert_eq!(triggered(&c), vec![false, true, true, false, false]);
         Ok(())
     }
 

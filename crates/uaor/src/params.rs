@@ -162,6 +162,14 @@ impl Params {
         Ok(())
     }
 
+    /// These settings with the window a stack of `num_layers` gives them written out, so that
+    /// what a server reports is what a request gets.
+    pub fn with_window_for(mut self, num_layers: usize) -> Self {
+        let (start, end) = self.window_for(num_layers);
+        self.window = Some([start, end]);
+        self
+    }
+
     /// The inclusive window of deciding layers for a stack of `num_layers`.
     pub fn window_for(&self, num_layers: usize) -> (usize, usize) {
         match self.window {

@@ -386,7 +386,7 @@ mod tests {
     #[test]
     fn torch_lockstep_speaks_the_scripts_protocol() -> anyhow::Result<()> {
         if Command::new("python3").arg("--version").output().is_err() {
-            eprintln!("notice: no python3; skipping the lockstep protocol test");
+            vla_testkit::skip("torch lockstep protocol", "no python3", vla_testkit::Missing::Environment);
             return Ok(());
         }
         let dir = tempfile::tempdir()?;

@@ -178,6 +178,35 @@ fn index_entries_outside_the_checkpoint_are_refused() -> Result<()> {
     Ok(())
 }
 
+/// A Hugging Face cache snapshot's files are symlinks into the repo's `blobs/`: they load. A
+/// symlink out of the repo folder, or a head file (found by name, not by index) leading out of
+/// the checkpoint, is refused.
+#[cfg(unix)]
+#[test]
+fn hub_snapshot_symlinks_load_and_found_files_stay_inside() -> Result<()> {
+    use std::os::unix::fs::symlink;
+    let repo = tmpdir("models--org--name");
+    let (blobs, snap) = (repo.join("blobs"), repo.join("snapshots").join("abc123"));
+    std::fs::create_dir_all(&blobs)?;
+    std::fs::create_dir_all(&snap)?;
+    let staged = tmpdir("staged");
+    let want = write_sharded(&staged)?;
+    for entry in std::fs::read_dir(&staged)? {
+        let name = entry?.file_name();
+        let blob = blobs.join(format!("blob-{}", name.to_string_lossy()));
+        std::fs::copy(staged.join(&name), &blob)?;
+        symlink(Path::new("../../blobs").join(blob.file_name().unwrap_or_default()), snap.join(&name))?;
+    }
+    let w = Weights::open(&snap)?;
+    assert_eq!(w.len(), want.len());
+    let outside = tmpdir("outside-head");
+    std::fs::write(outside.join("x"), "SECRET")?;
+    symlink(outside.join("x"), snap.join("action_head--100_checkpoint.pt"))?;
+    let err = checkpoint::find_oft_head(&snap, "action_head").err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(err.contains("action_head--100_checkpoint.pt") && err.contains("leading out") && !err.contains("SECRET"), "{err}");
+    Ok(())
+}
+
 #[test]
 fn no_weights_in_dir() {
     let dir = tmpdir("empty");

@@ -9,6 +9,7 @@ pub enum Code {
     InvalidArgument,
     Unauthenticated,
     NotFound,
+    MethodNotAllowed,
     PayloadTooLarge,
     ResourceExhausted,
     Unavailable,
@@ -23,6 +24,7 @@ impl Code {
             Code::InvalidArgument => StatusCode::BAD_REQUEST,
             Code::Unauthenticated => StatusCode::UNAUTHORIZED,
             Code::NotFound => StatusCode::NOT_FOUND,
+            Code::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             Code::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             Code::ResourceExhausted => StatusCode::TOO_MANY_REQUESTS,
             Code::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
@@ -38,6 +40,7 @@ impl Code {
             Code::InvalidArgument => tonic::Code::InvalidArgument,
             Code::Unauthenticated => tonic::Code::Unauthenticated,
             Code::NotFound => tonic::Code::NotFound,
+            Code::MethodNotAllowed => tonic::Code::Unimplemented,
             // gRPC has no "too large" code; the message limit itself answers RESOURCE_EXHAUSTED.
             Code::PayloadTooLarge | Code::ResourceExhausted => tonic::Code::ResourceExhausted,
             Code::Unavailable => tonic::Code::Unavailable,
@@ -53,6 +56,7 @@ impl Code {
             Code::InvalidArgument => "invalid_argument",
             Code::Unauthenticated => "unauthenticated",
             Code::NotFound => "not_found",
+            Code::MethodNotAllowed => "method_not_allowed",
             Code::PayloadTooLarge => "payload_too_large",
             Code::ResourceExhausted => "resource_exhausted",
             Code::Unavailable => "unavailable",
@@ -146,3 +150,48 @@ impl From<ServeError> for tonic::Status {
 }
 
 pub type ServeResult<T> = Result<T, ServeError>;
+
+/// `message` with every absolute path cut to its last component (`…/config.json`): what a
+/// client may see of a load error. The full text goes to the log.
+pub fn without_paths(message: &str) -> String {
+    let mut out = String::with_capacity(message.len());
+    let mut rest = message;
+    while let Some(at) = rest.find('/') {
+        let starts_path = at == 0 || rest[..at].ends_with([' ', '`', '(', '"', '\'', '=']);
+        if !starts_path {
+            out.push_str(&rest[..=at]);
+            rest = &rest[at + 1..];
+            continue;
+        }
+        out.push_str(&rest[..at]);
+        let path = &rest[at..];
+        let mut end = path.find([' ', '`', ')', '"', '\'', ',', '\n']).unwrap_or(path.len());
+        // A trailing `:` or `.` ends a sentence, not the path.
+        while end > 1 && path[..end].ends_with([':', '.', ';']) {
+            end -= 1;
+        }
+        let last = path[..end].trim_end_matches('/').rsplit('/').next().unwrap_or_default();
+        out.push_str(if last.is_empty() { "/" } else { "…/" });
+        out.push_str(last);
+        rest = &path[end..];
+    }
+    out.push_str(rest);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::without_paths;
+
+    #[test]
+    fn absolute_paths_are_cut_to_their_file_names() {
+        assert_eq!(
+            without_paths("checkpoint `/tmp/x/ckpt`: /tmp/x/ckpt/config.json: expected value at line 1"),
+            "checkpoint `…/ckpt`: …/config.json: expected value at line 1"
+        );
+        assert_eq!(without_paths("reading /data/m/model.safetensors."), "reading …/model.safetensors.");
+        assert_eq!(without_paths("shape 2/3 and a/b stay; (/etc/passwd) goes"), "shape 2/3 and a/b stay; (…/passwd) goes");
+        assert_eq!(without_paths("no slash here"), "no slash here");
+        assert_eq!(without_paths("/"), "/");
+    }
+}

@@ -243,9 +243,9 @@ pub async fn wait_for_metric(s: &Server, line: &str) -> String {
     panic!("metric `{line}` never appeared in:\n{text}");
 }
 
-pub fn have(cmd: &str, args: &[&str]) -> bool {
-    Command::new(cmd).args(args).stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success())
-}
+/// Whether an optional dependency runs (a skip then goes through `vla_testkit::skip`).
+#[allow(unused_imports)]
+pub use vla_testkit::runs as have;
 
 /// Largest absolute difference between two `[[f64]]` JSON matrices, over `b`'s largest
 /// magnitude (the parity tests' relative error).

@@ -245,10 +245,12 @@ pub fn openpi_norm_stats_path(checkpoint_dir: impl AsRef<Path>, asset_id: Option
         .map(|rd| rd.filter_map(|e| e.ok()).filter(|e| e.path().join(NORM_STATS).is_file()).map(|e| e.file_name().to_string_lossy().into_owned()).collect())
         .unwrap_or_default();
     ids.sort();
+    let dir = checkpoint_dir.as_ref();
+    let stats_of = |id: &str| crate::checkpoint::weights::inside(dir, &format!("assets/{id}/{NORM_STATS}"), &assets);
     match asset_id {
-        Some(id) if ids.iter().any(|i| i == id) => Ok(assets.join(id).join(NORM_STATS)),
+        Some(id) if ids.iter().any(|i| i == id) => stats_of(id),
         Some(id) => Err(Error::Config(format!("asset `{id}` has no {NORM_STATS} under {}; available assets: {ids:?}", assets.display()))),
-        None if ids.len() == 1 => Ok(assets.join(&ids[0]).join(NORM_STATS)),
+        None if ids.len() == 1 => stats_of(&ids[0]),
         None if ids.is_empty() => Err(Error::Checkpoint { path: assets, message: format!("no `<asset_id>/{NORM_STATS}`") }),
         None => Err(Error::Config(format!("{} has several assets; set the asset id to one of {ids:?}", assets.display()))),
     }

@@ -396,7 +396,7 @@ pub fn find_oft_head(dir: impl AsRef<Path>, stem: &str) -> Result<HeadFile> {
             continue;
         };
         if let Ok(step) = step.parse::<u64>() {
-            found.push((step, safetensors, entry.path()));
+            found.push((step, safetensors, contained(dir, entry.path())?));
         }
     }
     found.sort();
@@ -417,12 +417,26 @@ pub fn find_oft_head(dir: impl AsRef<Path>, stem: &str) -> Result<HeadFile> {
     Ok(HeadFile { path, step })
 }
 
+/// `path`, a file found in checkpoint folder `dir`, unless a symlink leads it out of the folder.
+fn contained(dir: &Path, path: PathBuf) -> Result<PathBuf> {
+    if crate::checkpoint::weights::resolves_inside(dir, &path) {
+        return Ok(path);
+    }
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    Err(Error::Checkpoint { path: dir.to_path_buf(), message: format!("`{name}` is a symlink leading out of the checkpoint directory") })
+}
+
 /// The one file with extension `ext` in `dir` (CogACT: `checkpoints/*.pt`); none or several →
 /// [`Error::Checkpoint`] listing what was found.
 pub fn find_single_file(dir: impl AsRef<Path>, ext: &str) -> Result<PathBuf> {
     let dir = dir.as_ref();
     let read = std::fs::read_dir(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
-    let mut found: Vec<PathBuf> = read.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file() && p.extension().is_some_and(|e| e == ext)).collect();
+    let mut found: Vec<PathBuf> = read
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == ext))
+        .map(|p| contained(dir, p))
+        .collect::<Result<_>>()?;
     found.sort();
     match found.len() {
         1 => Ok(found.remove(0)),

@@ -40,13 +40,20 @@ pub(crate) fn inside(dir: &Path, name: &str, source: &Path) -> Result<PathBuf> {
         return Err(refuse("is not a relative path inside the checkpoint directory"));
     }
     let path = dir.join(name);
-    // A missing file is the caller's error to report; one that exists must resolve inside.
-    if let (Ok(real), Ok(root)) = (path.canonicalize(), dir.canonicalize()) {
-        if !real.starts_with(&root) {
-            return Err(refuse("leads out of the checkpoint directory"));
-        }
+    if !resolves_inside(dir, &path) {
+        return Err(refuse("leads out of the checkpoint directory"));
     }
     Ok(path)
+}
+
+/// Whether `path`, symlinks resolved, lies inside checkpoint `dir`. A Hugging Face cache
+/// snapshot (`models--org--name/snapshots/<rev>/`) holds symlinks into the repo's own
+/// `blobs/`, so there the repo folder is the boundary. A missing file is the caller's error
+/// to report, so it passes here.
+pub(crate) fn resolves_inside(dir: &Path, path: &Path) -> bool {
+    let (Ok(real), Ok(root)) = (path.canonicalize(), dir.canonicalize()) else { return true };
+    let hub_repo = root.parent().filter(|p| p.file_name().is_some_and(|n| n == "snapshots")).and_then(Path::parent);
+    real.starts_with(hub_repo.unwrap_or(&root))
 }
 
 /// The shard index (`{"weight_map": {tensor: shard file}}`).

@@ -357,10 +357,19 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    /// No BLAS in this pass: scripts/test's MKL pass runs the check. One named in
+    /// `VLA_SERVE_BLAS` that does not load is a skip nothing covers.
+    fn unloaded(check: &str) {
+        match std::env::var("VLA_SERVE_BLAS") {
+            Ok(path) => vla_testkit::skip(check, &format!("VLA_SERVE_BLAS={path} does not load"), vla_testkit::Missing::Environment),
+            Err(_) => vla_testkit::skip(check, "VLA_SERVE_BLAS unset", vla_testkit::Missing::LaterPass("mkl")),
+        }
+    }
+
     #[test]
     fn blas_linear_matches_candle_to_f32_rounding() -> candle_core::Result<()> {
         let Some(b) = get() else {
-            eprintln!("notice: VLA_SERVE_BLAS is unset or unloadable; the BLAS path is not exercised");
+            unloaded("BLAS linear parity");
             return Ok(());
         };
         let dev = Device::Cpu;
@@ -384,7 +393,7 @@ mod tests {
     #[test]
     fn mkl_threading_layer_loads_while_the_wait_policy_is_set() {
         if get().is_none() {
-            eprintln!("notice: VLA_SERVE_BLAS is unset or unloadable; the load order is not exercised");
+            unloaded("MKL threading-layer load order");
             return;
         }
         let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
@@ -396,7 +405,7 @@ mod tests {
     #[test]
     fn blas_bf16_linear_matches_an_f32_product_to_bf16_rounding() -> candle_core::Result<()> {
         let Some(b) = get().filter(|b| b.has_bf16()) else {
-            eprintln!("notice: no BLAS with a bf16 GEMM; the bf16 path is not exercised");
+            vla_testkit::skip("BLAS bf16 parity", "the loaded BLAS has no bf16 GEMM", vla_testkit::Missing::Environment);
             return Ok(());
         };
         let dev = Device::Cpu;
@@ -417,7 +426,7 @@ mod tests {
     #[test]
     fn packed_weight_matches_candle_at_any_row_count() -> candle_core::Result<()> {
         let Some(b) = get().filter(|b| b.can_pack(DType::F32)) else {
-            eprintln!("notice: no BLAS with a packed GEMM; the packed head is not exercised");
+            vla_testkit::skip("BLAS packed head", "the loaded BLAS has no packed GEMM", vla_testkit::Missing::Environment);
             return Ok(());
         };
         let dev = Device::Cpu;

@@ -74,6 +74,10 @@ fn state(v: &Value) -> ServeResult<Vec<f32>> {
         return list.iter().map(|x| x.as_f64().map(|x| x as f32)).collect::<Option<Vec<_>>>().ok_or_else(|| ServeError::invalid("state", "expected numbers"));
     }
     let a = numpy(v, "state")?;
+    // One state vector: `[D]`, or `[1, D]` (a batch of one); never a silently flattened matrix.
+    if !matches!(a.shape[..], [_] | [1, _]) {
+        return Err(ServeError::invalid("state.shape", format!("expected one state vector [D] (or [1, D]), got {:?}", a.shape)));
+    }
     match a.dtype.as_str() {
         "<f4" => Ok(a.data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()),
         "<f8" => Ok(a.data.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32).collect()),
@@ -174,6 +178,14 @@ mod tests {
         assert_eq!(numpy(&bad_len, "full_image").err().and_then(|e| e.field), Some("full_image".into()));
         let bad_dtype = arr("<i2", &[1], &[0; 2]);
         assert_eq!(numpy(&bad_dtype, "state").err().and_then(|e| e.field), Some("state.dtype".into()));
+    }
+
+    #[test]
+    fn a_state_matrix_is_refused_not_flattened() {
+        let f4 = |shape: &[usize], n: usize| arr("<f4", shape, &vec![0u8; 4 * n]);
+        assert_eq!(state(&f4(&[2, 4], 8)).err().and_then(|e| e.field), Some("state.shape".into()));
+        assert_eq!(state(&f4(&[1, 8], 8)).map(|v| v.len()).ok(), Some(8));
+        assert_eq!(state(&f4(&[8], 8)).map(|v| v.len()).ok(), Some(8));
     }
 
     #[test]

@@ -34,7 +34,15 @@ pub fn router(app: Arc<App>) -> Router {
         .merge(crate::api::dashboard::pages())
         .merge(guarded)
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
         .with_state(app)
+}
+
+/// A 405 with the same JSON error body as every other refusal.
+async fn method_not_allowed(req: Request) -> ServeError {
+    let what = format!("{} is not allowed on {}", req.method(), req.uri().path());
+    let _ = axum::body::to_bytes(req.into_body(), 1 << 20).await;
+    ServeError::new(Code::MethodNotAllowed, what)
 }
 
 /// A 404 that reads the request's body first (up to 1 MiB): a body left unread makes the
@@ -179,7 +187,7 @@ fn state_json(name: &str, state: &ModelState) -> Value {
     match state {
         ModelState::Ready(info) => json!({"name": name, "state": "ready", "info": **info}),
         ModelState::Loading { stage } => json!({"name": name, "state": "loading", "stage": stage}),
-        ModelState::Failed(msg) => json!({"name": name, "state": "failed", "error": msg}),
+        ModelState::Failed(msg) => json!({"name": name, "state": "failed", "error": crate::error::without_paths(msg)}),
     }
 }
 
@@ -193,8 +201,22 @@ async fn get_model(State(app): State<Arc<App>>, Path(name): Path<String>) -> Res
     Ok(Json(state_json(&m.name, &m.state())))
 }
 
-async fn readyz(State(app): State<Arc<App>>) -> (StatusCode, Json<Value>) {
-    let models: Vec<Value> = app.engine.models().iter().map(|m| state_json(&m.name, &m.state())).collect();
+/// Open to probes; with auth on, only a token holder sees more than ready / not ready per model.
+async fn readyz(State(app): State<Arc<App>>, headers: HeaderMap) -> (StatusCode, Json<Value>) {
+    let full = app.is_authorized(headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()));
+    let models: Vec<Value> = app
+        .engine
+        .models()
+        .iter()
+        .map(|m| {
+            let state = m.state();
+            if full {
+                state_json(&m.name, &state)
+            } else {
+                json!({"name": m.name, "ready": matches!(state, ModelState::Ready(_))})
+            }
+        })
+        .collect();
     let ready = app.engine.all_ready();
     let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, Json(json!({"ready": ready, "models": models})))

@@ -94,7 +94,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     anyhow::ensure!((0.0..=1.0).contains(&a.target_rate), "--target-rate {} is not in [0, 1]", a.target_rate);
     let model = configured_model(&a.config, &a.model)?;
     let observations = crate::commands::record::read_all(&a.observations)?;
-    let policy = crate::loader::load(&model, &|_| {})?;
+    let policy = crate::loader::load(&model, &|_| {}).with_context(|| format!("model `{}`", model.name))?;
     let base = base_params(&model)?;
     let series = measure(policy.as_ref(), &observations, &Params { trigger: Trigger::None, ..base.clone() })?;
     let num_layers = policy.info().num_layers;

@@ -43,18 +43,52 @@ fn observation(a: &PredictArgs, r: &RemoteArgs) -> anyhow::Result<pb::Observatio
     Ok(crate::api::grpc::wire_observation(r.model.clone().unwrap_or_default(), &input))
 }
 
+/// What `--server` names: a gRPC endpoint; the usual mistake is the REST port or a REST URL.
+const GRPC_HINT: &str = "--server takes the server's gRPC address (`grpc_addr`, default http://127.0.0.1:50051; `serve` prints it as `listening rest=… grpc=…`)";
+
 async fn remote(a: &PredictArgs, r: &RemoteArgs, server: &str) -> anyhow::Result<Prediction> {
     let url = if server.contains("://") { server.to_string() } else { format!("http://{server}") };
-    let mut client = PolicyServiceClient::connect(url.clone()).await.with_context(|| format!("connecting to {url}"))?;
+    if let Some(path) = url.split("://").nth(1).and_then(|rest| rest.find('/').map(|i| &rest[i..])).filter(|p| *p != "/") {
+        anyhow::bail!("--server {server}: `{path}` is a REST path; {GRPC_HINT}; REST clients POST to /v1/predict");
+    }
+    let mut client =
+        PolicyServiceClient::connect(url.clone()).await.with_context(|| format!("connecting to {url} (is `vla-serve serve` running there? {GRPC_HINT})"))?;
     client = client.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20);
     let mut req = tonic::Request::new(pb::PredictRequest { observation: Some(observation(a, r)?) });
     req.set_timeout(Duration::from_millis(r.timeout_ms));
     if let Some(token) = &r.auth_token {
         req.metadata_mut().insert("authorization", format!("Bearer {token}").parse().context("--auth-token is not a valid header value")?);
     }
-    let resp = client.predict(req).await.map_err(|s| anyhow::anyhow!("server answered {:?}: {}", s.code(), s.message()))?;
+    let resp = match client.predict(req).await {
+        Ok(resp) => resp,
+        Err(s) => return Err(answer_error(&url, server, s).await),
+    };
     let chunk = resp.into_inner().chunk.context("the server sent no chunk")?;
     prediction(chunk)
+}
+
+/// A failed call, said plainly; a protocol failure from a REST port names the right flag.
+async fn answer_error(url: &str, server: &str, s: tonic::Status) -> anyhow::Error {
+    use tonic::Code;
+    let protocol_failure = matches!(s.code(), Code::Unknown | Code::Internal | Code::Unavailable | Code::Unimplemented);
+    if protocol_failure && answers_http1(url).await {
+        return anyhow::anyhow!("--server {server} answers HTTP/1.1: that is the REST port, not gRPC ({}); {GRPC_HINT}", s.message());
+    }
+    anyhow::anyhow!("server answered {:?}: {}", s.code(), s.message())
+}
+
+/// Whether `url`'s host answers a plain HTTP/1.1 request (the REST server does; gRPC does not).
+async fn answers_http1(url: &str) -> bool {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let Some(authority) = url.split("://").nth(1).map(|r| r.trim_end_matches('/')) else { return false };
+    let probe = async {
+        let mut conn = tokio::net::TcpStream::connect(authority).await.ok()?;
+        conn.write_all(b"GET /healthz HTTP/1.1\r\nHost: probe\r\nConnection: close\r\n\r\n").await.ok()?;
+        let mut head = [0u8; 8];
+        conn.read_exact(&mut head).await.ok()?;
+        Some(head.starts_with(b"HTTP/1."))
+    };
+    tokio::time::timeout(Duration::from_secs(2), probe).await.ok().flatten().unwrap_or(false)
 }
 
 fn prediction(c: pb::ActionChunk) -> anyhow::Result<Prediction> {
@@ -65,7 +99,7 @@ fn prediction(c: pb::ActionChunk) -> anyhow::Result<Prediction> {
 }
 
 fn layers(l: Vec<pb::LayerTrace>) -> uaor::Trace {
-    uaor::Trace { layers: l.into_iter().map(|l| uaor::LayerTrace { layer: l.layer as usize, entropy: l.entropy, injected: l.injected }).collect() }
+    uaor::Trace { layers: l.into_iter().map(|l| uaor::LayerTrace { layer: l.layer as usize, entropy: l.entropy, triggered: l.triggered, injected: l.injected }).collect() }
 }
 
 fn trace(t: pb::Trace) -> PolicyTrace {

@@ -79,6 +79,7 @@ async fn serve(cfg: Config) -> anyhow::Result<()> {
     let metrics = Arc::new(Metrics::default());
     let engine = Engine::start(&cfg, metrics.clone())?;
     let app = Arc::new(App { engine: engine.clone(), metrics, limits: cfg.limits.clone(), auth_token: cfg.auth_token()? });
+    crate::request::configure_images(&cfg.limits);
     let openpi = match cfg.server.openpi_addr {
         Some(addr) => Some(TcpListener::bind(addr).await.with_context(|| format!("binding the openpi endpoint on {addr}"))?),
         None => None,
@@ -95,7 +96,7 @@ async fn serve(cfg: Config) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
     tokio::spawn(wait_for_signal(stop_tx));
     let rest_task = tokio::spawn(serve_rest(rest, app.clone(), tls.clone(), stop_rx.clone()));
-    let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), tls, stop_rx.clone()));
+    let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), tls, cfg.server.open_reflection, stop_rx.clone()));
     if let Some(listener) = openpi {
         let router = crate::api::openpi::router(app.clone(), cfg.server.openpi_model.clone(), stop_rx.clone());
         let stop = stop_rx.clone();
@@ -196,7 +197,18 @@ async fn serve_rest(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls
     Ok(())
 }
 
-async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls::Tls>, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
+/// The token check on a gRPC service; `open` lets everyone through.
+fn token_check(app: Arc<App>, open: bool) -> impl Fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> + Clone {
+    move |req: tonic::Request<()>| {
+        if open {
+            return Ok(req);
+        }
+        let header = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        app.authorize(header).map(|()| req).map_err(tonic::Status::from)
+    }
+}
+
+async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls::Tls>, open_reflection: bool, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
     let limit = app.limits.max_request_bytes;
     let (health, health_svc) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
@@ -211,11 +223,10 @@ async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
     let policy = PolicyServiceServer::new(GrpcService { app: app.clone() }).max_decoding_message_size(limit).max_encoding_message_size(limit);
-    let auth_app = app.clone();
-    let policy = InterceptedService::new(policy, move |req: tonic::Request<()>| {
-        let header = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        auth_app.authorize(header).map(|()| req).map_err(tonic::Status::from)
-    });
+    let policy = InterceptedService::new(policy, token_check(app.clone(), false));
+    // Reflection lists the services and messages: behind the token too, unless opened.
+    let reflection = InterceptedService::new(reflection, token_check(app.clone(), open_reflection));
+    let reflection_alpha = InterceptedService::new(reflection_alpha, token_check(app.clone(), open_reflection));
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = &tls {
         builder = builder.tls_config(tls.grpc())?;

@@ -83,7 +83,7 @@ fn observations(a: &TraceArgs) -> anyhow::Result<Vec<Observation>> {
 fn policy(a: &TraceArgs, num_images: usize) -> anyhow::Result<(Box<dyn Policy>, Params, String)> {
     if let (Some(path), Some(name)) = (&a.config, &a.model) {
         let model = crate::commands::calibrate::configured_model(path, name)?;
-        let policy = crate::loader::load(&model, &|_| {})?;
+        let policy = crate::loader::load(&model, &|_| {}).with_context(|| format!("model `{name}`"))?;
         return Ok((policy, crate::commands::calibrate::base_params(&model)?, name.clone()));
     }
     let spec = a.checkpoint.as_deref().context("give --checkpoint, or --config and --model")?;

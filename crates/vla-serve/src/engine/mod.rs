@@ -211,7 +211,8 @@ impl Worker {
             Err(e) => {
                 let msg = format!("{e:#}");
                 tracing::error!(model = %self.cfg.name, error = %msg, "model failed to load");
-                self.handle.set_state(ModelState::Failed(msg));
+                // Clients see the state; the log above keeps the full paths.
+                self.handle.set_state(ModelState::Failed(crate::error::without_paths(&msg)));
                 return;
             }
         };
@@ -220,7 +221,10 @@ impl Worker {
             self.handle.set_state(ModelState::Failed(msg));
             return;
         }
-        self.handle.set_state(ModelState::Ready(Arc::new(policy.info().clone())));
+        let mut info = policy.info().clone();
+        // `/v1/models`, gRPC `ModelInfo` and the dashboard report the window requests get.
+        info.default_uaor = info.default_uaor.map(|p| p.with_window_for(info.num_layers));
+        self.handle.set_state(ModelState::Ready(Arc::new(info)));
         let mut batcher = Batcher { rx, pending: VecDeque::new(), limits: self.limits.clone() };
         while let Some(batch) = batcher.next() {
             self.run_batch(policy.as_ref(), batch);

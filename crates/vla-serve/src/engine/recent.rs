@@ -47,7 +47,7 @@ mod tests {
     fn keeps_the_most_recent_forwards() {
         let r = Recent::default();
         for i in 0..RECENT + 5 {
-            let t = uaor::Trace { layers: vec![uaor::LayerTrace { layer: 0, entropy: Some(i as f32), injected: false }] };
+            let t = uaor::Trace { layers: vec![uaor::LayerTrace { layer: 0, entropy: Some(i as f32), triggered: false, injected: false }] };
             r.push("m", &PolicyTrace::Single(t));
         }
         let kept = r.of("m");

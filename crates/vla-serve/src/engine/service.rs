@@ -52,11 +52,16 @@ impl App {
     /// Checks a presented bearer token against the configured one.
     pub fn authorize(&self, header: Option<&str>) -> ServeResult<()> {
         let Some(token) = &self.auth_token else { return Ok(()) };
-        match header.and_then(|h| h.strip_prefix("Bearer ")) {
+        match header.and_then(bearer) {
             Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Ok(()),
             Some(_) => Err(ServeError::new(Code::Unauthenticated, "invalid bearer token")),
             None => Err(ServeError::new(Code::Unauthenticated, "missing `authorization: Bearer <token>`")),
         }
+    }
+
+    /// Whether `header` carries the configured token (always true with auth off).
+    pub fn is_authorized(&self, header: Option<&str>) -> bool {
+        self.authorize(header).is_ok()
     }
 
     /// One predict request from any front end; `api` labels metrics.
@@ -122,4 +127,26 @@ impl Drop for CancelGuard<'_> {
 /// Compares without an early exit, so timing does not reveal the token's prefix.
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The token of an `Authorization: Bearer <token>` value; the scheme is case-insensitive
+/// (RFC 7235), so `bearer` and `BEARER` work too.
+fn bearer(header: &str) -> Option<&str> {
+    let (scheme, token) = header.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::bearer;
+
+    #[test]
+    fn the_bearer_scheme_is_case_insensitive_and_nothing_else_passes() {
+        for h in ["Bearer t0k", "bearer t0k", "BEARER  t0k"] {
+            assert_eq!(bearer(h), Some("t0k"), "{h}");
+        }
+        for h in ["Basic t0k", "Bearert0k", "t0k", ""] {
+            assert_eq!(bearer(h), None, "{h}");
+        }
+    }
 }

@@ -12,7 +12,9 @@ use vla_models::policies::Policy;
 use crate::config::{parse_device, DeviceName, Family, ModelConfig, DEMO_CHECKPOINT};
 use crate::loader::policy::{load_policy, LoadChoices};
 
-/// Resolves, checks and loads `cfg`; `stage` reports progress for `/readyz`.
+/// Resolves, checks and loads `cfg`; `stage` reports progress for `/readyz`. Errors do not name
+/// the model: each caller names it once (the engine's state, `serve`'s exit message, the
+/// `--model` of `trace` and `calibrate`).
 pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn Policy>> {
     let name = cfg.name.as_str();
     let device = device_of(&cfg.device)?;
@@ -31,8 +33,8 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         center_crop: cfg.center_crop,
         default_uaor: cfg.default_uaor()?,
         libero_gripper: false,
-        statistics: cfg.statistics.as_deref().map(|s| side_file(cfg, "statistics", s)).transpose()?,
-        tokenizer: cfg.tokenizer.as_deref().map(|s| side_file(cfg, "tokenizer", s)).transpose()?,
+        statistics: cfg.statistics.as_deref().map(|s| side_file("statistics", s)).transpose()?,
+        tokenizer: cfg.tokenizer.as_deref().map(|s| side_file("tokenizer", s)).transpose()?,
         action_model_type: cfg.action_model_type.clone(),
         lens_dtype: cfg.lens_dtype.map(|d| d.dtype()),
         device,
@@ -43,7 +45,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
     let info = policy.info();
     // A config that names a family must get that family (catches a checkpoint path mix-up).
     if let Some(f) = cfg.family {
-        anyhow::ensure!(f.as_str() == info.family, "model `{name}`: the config names family `{}`, the checkpoint holds `{}`", f.as_str(), info.family);
+        anyhow::ensure!(f.as_str() == info.family, "the config names family `{}`, the checkpoint holds `{}`", f.as_str(), info.family);
     }
     tracing::info!(model = name, family = %info.family, layers = info.num_layers, horizon = info.horizon, action_dim = info.action_dim, dtype = ?choices.dtype, secs = format_args!("{:.2}", t.elapsed().as_secs_f64()), "model ready");
     Ok(policy)
@@ -54,16 +56,16 @@ fn resolve(cfg: &ModelConfig) -> anyhow::Result<PathBuf> {
         tracing::warn!(model = %cfg.name, "serving the built-in demo policy: random weights, its actions are meaningless");
         return crate::loader::demo::checkpoint();
     }
-    vla_models::checkpoint::resolve(&cfg.checkpoint).with_context(|| format!("model `{}`: checkpoint `{}`", cfg.name, cfg.checkpoint))
+    vla_models::checkpoint::resolve(&cfg.checkpoint).with_context(|| format!("checkpoint `{}`", cfg.checkpoint))
 }
 
 /// A file the checkpoint lacks: a local path as given, or an `hf://` repo's snapshot dir.
-fn side_file(cfg: &ModelConfig, key: &str, spec: &str) -> anyhow::Result<PathBuf> {
+fn side_file(key: &str, spec: &str) -> anyhow::Result<PathBuf> {
     if spec.starts_with("hf://") {
-        return vla_models::checkpoint::resolve(spec).with_context(|| format!("model `{}`: {key} `{spec}`", cfg.name));
+        return vla_models::checkpoint::resolve(spec).with_context(|| format!("{key} `{spec}`"));
     }
     let path = PathBuf::from(spec);
-    anyhow::ensure!(path.exists(), "model `{}`: {key} `{spec}` does not exist", cfg.name);
+    anyhow::ensure!(path.exists(), "{key} `{spec}` does not exist");
     Ok(path)
 }
 
