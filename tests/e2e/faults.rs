@@ -188,7 +188,12 @@ async fn a_model_that_fails_to_load_does_not_take_the_others_down() {
             tokio::time::sleep(Duration::from_millis(25)).await;
         }
         assert_eq!(ready["models"][1]["state"], "failed", "{ready}");
-        assert!(ready["models"][1]["error"].as_str().unwrap().contains("model-00002-of-00002.safetensors"), "{ready}");
+        let error = ready["models"][1]["error"].as_str().unwrap();
+        assert!(error.contains("model-00002-of-00002.safetensors"), "{ready}");
+        // Clients see no absolute paths; the log keeps them for the operator.
+        let root_path = root.path().display().to_string();
+        assert!(!error.contains(&root_path) && !error.contains("/tmp/"), "{error}");
+        assert!(s.log().contains(&root_path), "the log names the full path");
         let url = format!("{}/v1/predict", s.rest);
         let mut b = predict_body();
         b["model"] = json!("demo");

@@ -161,6 +161,52 @@ async fn bearer_token_guards_the_api_but_not_health() {
         let mut req = tonic::Request::new(pb::PredictRequest { observation: Some(observation(0)) });
         req.metadata_mut().insert("authorization", "Bearer s3cret".parse().unwrap());
         assert!(g.predict(req).await.is_ok());
+        // RFC 7235: the scheme is case-insensitive.
+        let r = c.post(&url).header("authorization", "bearer s3cret").json(&predict_body()).send().await.unwrap();
+        assert_eq!(r.status(), 200);
+        // /readyz stays open, but tells only ready / not ready per model without the token.
+        let open: Value = c.get(format!("{}/readyz", s.rest)).send().await.unwrap().json().await.unwrap();
+        assert_eq!(open, json!({"ready": true, "models": [{"name": "demo", "ready": true}]}));
+        let full: Value = c.get(format!("{}/readyz", s.rest)).bearer_auth("s3cret").send().await.unwrap().json().await.unwrap();
+        assert_eq!(full["models"][0]["info"]["action_dim"], 7, "{full}");
+        // Reflection follows the token.
+        assert_eq!(list_services(&s, None).await.err(), Some(tonic::Code::Unauthenticated));
+        assert!(list_services(&s, Some("s3cret")).await.is_ok_and(|names| names.iter().any(|n| n == "vla.v1.PolicyService")));
+        let opened = Server::demo_with("[server]\nauth_token = \"s3cret\"\nopen_reflection = true").ready().await;
+        assert!(list_services(&opened, None).await.is_ok());
+    })
+    .await
+}
+
+/// The services gRPC reflection lists, or the call's error code.
+async fn list_services(s: &Server, token: Option<&str>) -> Result<Vec<String>, tonic::Code> {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    let channel = tonic::transport::Channel::from_shared(s.grpc.clone()).unwrap().connect().await.unwrap();
+    let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let mut call = tonic::Request::new(tokio_stream::iter(vec![req]));
+    if let Some(t) = token {
+        call.metadata_mut().insert("authorization", format!("Bearer {t}").parse().unwrap());
+    }
+    let mut resp = ServerReflectionClient::new(channel).server_reflection_info(call).await.map_err(|e| e.code())?.into_inner();
+    let msg = resp.message().await.map_err(|e| e.code())?.ok_or(tonic::Code::Unknown)?;
+    match msg.message_response {
+        Some(MessageResponse::ListServicesResponse(list)) => Ok(list.service.into_iter().map(|s| s.name).collect()),
+        _ => Err(tonic::Code::Unknown),
+    }
+}
+
+#[tokio::test]
+async fn a_wrong_method_gets_a_json_405() {
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let r = reqwest::get(format!("{}/v1/predict", s.rest)).await.unwrap();
+        assert_eq!(r.status(), 405);
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["error"]["code"], "method_not_allowed", "{v}");
+        assert!(v["error"]["message"].as_str().is_some_and(|m| m.contains("GET")), "{v}");
     })
     .await
 }
