@@ -119,3 +119,61 @@ async fn sigterm_drains_in_flight_requests_and_exits_zero() {
     })
     .await
 }
+
+/// A `words`-word instruction, distinct per `tag` (so such requests never share a batch).
+fn long_instruction(tag: usize, words: usize) -> String {
+    (0..words).map(|w| format!("w{tag}x{w}")).collect::<Vec<_>>().join(" ")
+}
+
+#[tokio::test]
+async fn an_instruction_over_the_token_limit_is_a_400_naming_it() {
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let c = reqwest::Client::new();
+        let mut b = predict_body();
+        b["instruction"] = json!(long_instruction(0, 300));
+        let (status, v) = post(&c, &format!("{}/v1/predict", s.rest), &b).await;
+        assert_eq!((status, v["error"]["field"].as_str()), (400, Some("instruction")), "{v}");
+        let message = v["error"]["message"].as_str().unwrap_or_default();
+        assert!(message.contains("at most 64") && message.contains("max_instruction_tokens"), "{message}");
+        b["instruction"] = json!("pick up the black bowl");
+        assert_eq!(post(&c, &format!("{}/v1/predict", s.rest), &b).await.0, 200);
+    })
+    .await
+}
+
+/// Admission by size: a short request sent while long ones queue is computed before them,
+/// not after the whole burst (first in, first out would answer it last).
+#[tokio::test]
+async fn a_burst_of_long_requests_does_not_hold_a_short_one_behind_it() {
+    bounded(async {
+        let s = Server::with_config(&format!("[limits]\nmax_batch = 1\nbatch_wait_ms = 0\n{DEMO_MODEL}\nmax_instruction_tokens = 4000")).ready().await;
+        let (c, url) = (reqwest::Client::new(), format!("{}/v1/predict", s.rest));
+        let done = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let send = |tag: usize, body: Value| {
+            let (c, url, done) = (c.clone(), url.clone(), done.clone());
+            tokio::spawn(async move {
+                let status = post(&c, &url, &body).await.0;
+                done.lock().unwrap().push(tag);
+                status
+            })
+        };
+        let long: Vec<_> = (1..=6)
+            .map(|i| {
+                let mut b = predict_body();
+                b["instruction"] = json!(long_instruction(i, 300));
+                send(i, b)
+            })
+            .collect();
+        tokio::time::sleep(Duration::from_millis(150)).await;
+        let short = send(0, predict_body());
+        assert_eq!(short.await.unwrap(), 200);
+        for l in long {
+            assert_eq!(l.await.unwrap(), 200, "long requests are served too");
+        }
+        let order = done.lock().unwrap().clone();
+        let position = order.iter().position(|&t| t == 0).unwrap();
+        assert!(position <= 2, "the short request finished at position {position} of {order:?}");
+    })
+    .await
+}

@@ -38,6 +38,8 @@ pub struct ServerConfig {
     pub openpi_addr: Option<SocketAddr>,
     /// The model it answers for (optional when one model is served).
     pub openpi_model: Option<String>,
+    /// gRPC reflection without the token even when `auth_token` is set (default: it needs it).
+    pub open_reflection: bool,
 }
 
 impl Default for ServerConfig {
@@ -51,6 +53,7 @@ impl Default for ServerConfig {
             tls_key: None,
             openpi_addr: None,
             openpi_model: None,
+            open_reflection: false,
         }
     }
 }
@@ -67,11 +70,27 @@ pub struct Limits {
     pub batch_wait_ms: u64,
     /// Applied when the client sets none; 0 = no deadline.
     pub default_deadline_ms: u64,
+    /// Most pixels (width × height) one image may have, PNG and JPEG checked from the header
+    /// before any pixel is decoded, raw from its shape; a larger image gets a 400. The default,
+    /// 1280×1024 = 1310720, takes 720p and SXGA frames and keeps 16 concurrent requests of two
+    /// such images under 512 MB of decode and queue memory (each side is also capped at 4096).
+    pub max_image_pixels: std::num::NonZeroU64,
+    /// PNG/JPEG images decoded at once across all requests; the others wait their turn, so
+    /// decode buffers stay bounded under a burst.
+    pub max_concurrent_decodes: std::num::NonZeroUsize,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_request_bytes: 16 << 20, queue_depth: 64, max_batch: 8, batch_wait_ms: 2, default_deadline_ms: 30_000 }
+        Self {
+            max_request_bytes: 16 << 20,
+            queue_depth: 64,
+            max_batch: 8,
+            batch_wait_ms: 2,
+            default_deadline_ms: 30_000,
+            max_image_pixels: std::num::NonZeroU64::MIN.saturating_add(1280 * 1024 - 1),
+            max_concurrent_decodes: std::num::NonZeroUsize::MIN.saturating_add(3),
+        }
     }
 }
 
@@ -166,6 +185,15 @@ pub struct ModelConfig {
     pub lens_dtype: Option<DtypeName>,
     /// Per-session adaptive action ensemble (CogACT on SIMPLER); absent = off.
     pub ensemble: Option<EnsembleConfig>,
+    /// Longest instruction accepted, in the model's own tokens; longer ones get a 400 before
+    /// they queue. The default fits the training data: LIBERO, SIMPLER, CALVIN and DROID
+    /// instructions are under 40 tokens, and π0's tokenizer keeps 48 in all.
+    #[serde(default = "default_max_instruction_tokens")]
+    pub max_instruction_tokens: usize,
+}
+
+fn default_max_instruction_tokens() -> usize {
+    64
 }
 
 /// SimplerEnv's adaptive ensemble: each Session step also carries the weighted average of
@@ -234,6 +262,7 @@ impl Config {
                 ensemble: None,
                 action_model_type: None,
                 lens_dtype: None,
+                max_instruction_tokens: default_max_instruction_tokens(),
             }],
         }
     }

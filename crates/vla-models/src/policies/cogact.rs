@@ -515,6 +515,10 @@ impl Policy for CogAct {
         &mut self.decoder
     }
 
+    fn tokenizer(&self) -> Option<&Tokenizer> {
+        Some(&self.tokenizer)
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }

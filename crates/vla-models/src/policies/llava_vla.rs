@@ -398,6 +398,10 @@ impl Policy for LlavaVla {
         &mut self.decoder
     }
 
+    fn tokenizer(&self) -> Option<&Tokenizer> {
+        Some(&self.tokenizer)
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }

@@ -107,4 +107,9 @@ pub trait Policy: Send {
     /// The language backbone UaOR runs in (for opt-in settings such as
     /// [`crate::decoder::Decoder::set_lens_dtype`]).
     fn decoder_mut(&mut self) -> &mut crate::decoder::Decoder;
+    /// The instruction's tokenizer, so a server can bound an instruction's length before the
+    /// request queues.
+    fn tokenizer(&self) -> Option<&crate::checkpoint::Tokenizer> {
+        None
+    }
 }

@@ -389,6 +389,10 @@ impl Policy for OpenVlaOft {
         &mut self.decoder
     }
 
+    fn tokenizer(&self) -> Option<&Tokenizer> {
+        Some(&self.tokenizer)
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }

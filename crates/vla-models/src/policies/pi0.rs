@@ -563,6 +563,10 @@ impl Policy for Pi0 {
         &mut self.lm
     }
 
+    fn tokenizer(&self) -> Option<&Tokenizer> {
+        Some(&self.tokenizer)
+    }
+
     fn info(&self) -> &PolicyInfo {
         &self.info
     }

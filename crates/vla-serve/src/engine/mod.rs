@@ -59,6 +59,8 @@ pub struct Reply {
 }
 
 struct Job {
+    /// Instruction tokens: what makes one request cost more than another.
+    cost: usize,
     obs: Observation,
     opts: PredictOptions,
     /// The caller asked for the trace (it may be recorded anyway, for metrics).
@@ -75,6 +77,9 @@ pub struct ModelHandle {
     /// Sessions on this model also answer the adaptive ensemble of recent chunks.
     pub ensemble: Option<crate::config::EnsembleConfig>,
     state: RwLock<ModelState>,
+    /// The model's tokenizer once loaded: instructions are measured before they queue.
+    tokenizer: std::sync::OnceLock<Option<vla_models::checkpoint::Tokenizer>>,
+    max_instruction_tokens: usize,
     /// `None` once shutting down: new jobs are refused.
     tx: Mutex<Option<Sender<Job>>>,
 }
@@ -100,15 +105,28 @@ impl ModelHandle {
     /// Queues one request and awaits its answer. A full queue answers at once.
     pub async fn predict(&self, obs: Observation, opts: PredictOptions, deadline: Option<Instant>) -> ServeResult<Reply> {
         let (tx, rx) = oneshot::channel();
+        let cost = self.instruction_tokens(&obs.instruction)?;
         let key = BatchKey::of(&obs, &opts);
         let want_trace = opts.trace;
-        let job = Job { obs, opts, want_trace, key, enqueued: Instant::now(), deadline, reply: tx };
+        let job = Job { cost, obs, opts, want_trace, key, enqueued: Instant::now(), deadline, reply: tx };
         self.send(job)?;
         let answer = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), rx).await.map_err(|_| deadline_error())?,
             None => rx.await,
         };
         answer.map_err(|_| ServeError::internal("the engine dropped the request"))?
+    }
+
+    /// The instruction's length in tokens, refused over `max_instruction_tokens`: a long
+    /// instruction costs every request queued behind it.
+    fn instruction_tokens(&self, instruction: &str) -> ServeResult<usize> {
+        let Some(Some(tokenizer)) = self.tokenizer.get() else { return Ok(instruction.len()) };
+        let n = tokenizer.encode(instruction, false).map_err(|e| ServeError::invalid("instruction", format!("cannot be tokenized: {e}")))?.len();
+        if n > self.max_instruction_tokens {
+            let limit = self.max_instruction_tokens;
+            return Err(ServeError::invalid("instruction", format!("{n} tokens; model `{}` takes at most {limit} (max_instruction_tokens)", self.name)));
+        }
+        Ok(n)
     }
 
     fn send(&self, job: Job) -> ServeResult<()> {
@@ -146,6 +164,8 @@ impl Engine {
                 name: m.name.clone(),
                 ensemble: m.ensemble,
                 state: RwLock::new(ModelState::Loading { stage: "queued".into() }),
+                tokenizer: std::sync::OnceLock::new(),
+                max_instruction_tokens: m.max_instruction_tokens,
                 tx: Mutex::new(Some(tx)),
             });
             let worker = Worker { handle: handle.clone(), cfg: m.clone(), limits: cfg.limits.clone(), metrics: metrics.clone() };
@@ -221,6 +241,7 @@ impl Worker {
             self.handle.set_state(ModelState::Failed(msg));
             return;
         }
+        let _ = self.handle.tokenizer.set(policy.tokenizer().cloned());
         let mut info = policy.info().clone();
         // `/v1/models`, gRPC `ModelInfo` and the dashboard report the window requests get.
         info.default_uaor = info.default_uaor.map(|p| p.with_window_for(info.num_layers));
@@ -338,7 +359,13 @@ struct Batcher {
 impl Batcher {
     /// The next batch; `None` once the channel is closed and nothing is pending.
     fn next(&mut self) -> Option<Vec<Job>> {
-        let first = match self.pending.pop_front() {
+        while self.pending.len() < self.limits.queue_depth {
+            match self.rx.try_recv() {
+                Ok(j) => self.pending.push_back(j),
+                Err(_) => break,
+            }
+        }
+        let first = match self.pick() {
             Some(j) => j,
             None => self.rx.recv().ok()?,
         };
@@ -363,5 +390,20 @@ impl Batcher {
             }
         }
         Some(batch)
+    }
+
+    /// The cheapest waiting job (fewest instruction tokens; the oldest among equals), so a
+    /// burst of long requests cannot hold short ones past their deadline; but a job that has
+    /// waited `MAX_SKIP` goes first, so long ones are not starved either (their deadline, 30 s
+    /// by default, is far later).
+    fn pick(&mut self) -> Option<Job> {
+        const MAX_SKIP: Duration = Duration::from_secs(5);
+        let oldest = self.pending.front()?;
+        let at = if oldest.enqueued.elapsed() >= MAX_SKIP {
+            0
+        } else {
+            self.pending.iter().enumerate().min_by_key(|(i, j)| (j.cost, *i)).map_or(0, |(i, _)| i)
+        };
+        self.pending.remove(at)
     }
 }
