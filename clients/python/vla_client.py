@@ -4,6 +4,10 @@
 Setup:  pip install grpcio grpcio-tools
 Usage:  python3 clients/python/vla_client.py --server 127.0.0.1:50051 --steps 20
 
+A frame the server cannot answer (bad input, unknown model, queue full, deadline) comes back
+as a chunk with `error` set (code, message, field); the loop reports it on stderr, counts it
+in the summary's `errors`, and goes on with the next frame.
+
 The stubs are generated from proto/vla/v1/policy.proto at start-up (into a temp dir), so the
 repository holds no generated code. The loop sends synthetic frames, so the demo model's
 actions are as meaningless as its weights; swap `frame()` for real cameras.
@@ -44,11 +48,13 @@ def frame(pb, size, rng):
     return pb.Image(raw=pb.RawImage(data=data, height=size, width=size, channels=3))
 
 
-def observations(pb, info, steps, instruction, seed):
+def observations(pb, info, steps, instruction, seed, bad_frames=()):
+    """Synthetic frames; those in `bad_frames` carry a NaN proprio (or an empty instruction
+    for a model without proprio) to show how the server answers a bad frame."""
     rng = random.Random(seed)
     size = info.image_size or 224
     for t in range(steps):
-        yield pb.Observation(
+        obs = pb.Observation(
             model=info.name,
             instruction=instruction,
             images=[frame(pb, size, rng) for _ in info.cameras],
@@ -57,6 +63,20 @@ def observations(pb, info, steps, instruction, seed):
             timestep=t,
             timestamp=time.time(),
         )
+        if t in bad_frames:
+            if obs.proprio:
+                obs.proprio[0] = float("nan")
+            else:
+                obs.instruction = ""
+        yield obs
+
+
+def frame_error(chunk):
+    """The chunk's per-frame error as a dict, or None when the frame was answered."""
+    if not chunk.HasField("error"):
+        return None
+    e = chunk.error
+    return {"timestep": chunk.timestep, "code": e.code, "field": e.field, "message": e.message}
 
 
 def main():
@@ -67,6 +87,8 @@ def main():
     ap.add_argument("--model", default="")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--token", default=os.environ.get("VLA_SERVE_AUTH_TOKEN", ""))
+    ap.add_argument("--bad-frame", type=int, action="append", default=[],
+                    help="send a NaN proprio at this timestep (repeatable), to see the per-frame error")
     args = ap.parse_args()
 
     pb, pb_grpc = load_stubs()
@@ -78,10 +100,15 @@ def main():
         if info is None:
             raise SystemExit(f"no model {args.model!r}; serving {[m.name for m in models]}")
         started = time.time()
-        timesteps, shapes, injected = [], set(), 0
-        for chunk in stub.Session(observations(pb, info, args.steps, args.instruction, args.seed),
-                                  metadata=metadata, timeout=120):
+        timesteps, shapes, injected, errors = [], set(), 0, []
+        frames = observations(pb, info, args.steps, args.instruction, args.seed, set(args.bad_frame))
+        for chunk in stub.Session(frames, metadata=metadata, timeout=120):
             timesteps.append(chunk.timestep)
+            error = frame_error(chunk)
+            if error is not None:
+                errors.append(error)
+                print(f"frame {error['timestep']}: {error['code']}: {error['message']}", file=sys.stderr)
+                continue
             shapes.add(tuple(chunk.shape))
             injected += sum(layer.injected for layer in chunk.trace.layers)
         elapsed = time.time() - started
@@ -91,6 +118,7 @@ def main():
         "in_order": timesteps == list(range(args.steps)),
         "shapes": sorted(list(s) for s in shapes),
         "injected_layers": injected,
+        "errors": errors,
         "hz": round(len(timesteps) / elapsed, 2) if elapsed > 0 else None,
     }))
 

@@ -335,6 +335,14 @@ fn grpc_cases() -> Vec<(&'static str, pb::Observation, tonic::Code, &'static str
     ]
 }
 
+/// The REST name of a gRPC code (`FrameError.code` uses it).
+fn rest_code(code: tonic::Code) -> &'static str {
+    match code {
+        tonic::Code::NotFound => "not_found",
+        _ => "invalid_argument",
+    }
+}
+
 fn grpc_field(s: &tonic::Status) -> Option<&str> {
     s.metadata().get("vla-error-field").and_then(|v| v.to_str().ok())
 }
@@ -351,10 +359,12 @@ async fn grpc_refuses_each_bad_observation_and_keeps_serving_the_same_answer() {
             assert_eq!(e.code(), code, "{name}: {e:?}");
             assert_eq!(grpc_field(&e), Some(field), "{name}: {e:?}");
             assert!(e.message().contains(field), "{name}: {}", e.message());
-            // A session ends with the same status at the bad frame, after answering the good one.
-            let mut out = g.session(tokio_stream::iter(vec![observation(0), obs])).await.unwrap().into_inner();
-            assert!(out.message().await.unwrap().is_some(), "{name}");
-            assert_eq!(out.message().await.unwrap_err().code(), code, "{name} in a session");
+            // In a session the bad frame is answered in the stream, and the next frame is served.
+            let mut out = g.session(tokio_stream::iter(vec![observation(0), obs, observation(2)])).await.unwrap().into_inner();
+            assert!(out.message().await.unwrap().is_some_and(|c| c.error.is_none()), "{name}");
+            let e = out.message().await.unwrap().and_then(|c| c.error).unwrap_or_else(|| panic!("{name}: no frame error"));
+            assert_eq!((e.code.as_str(), e.field.as_str()), (rest_code(code), field), "{name} in a session");
+            assert!(out.message().await.unwrap().is_some_and(|c| c.error.is_none() && c.timestep == 2), "{name}: the session goes on");
             let after = g.predict(predict(observation(0))).await.unwrap().into_inner().chunk.unwrap().actions;
             let bits = |a: &[f64]| a.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&after), bits(&before), "after {name}");
@@ -509,6 +519,214 @@ async fn malformed_protobuf_is_invalid_argument_and_the_server_keeps_serving() {
         }
         let mut g = grpc_client(&s).await;
         assert!(g.predict(pb::PredictRequest { observation: Some(observation(0)) }).await.is_ok());
+    })
+    .await
+}
+
+/// The three JPEG corruptions: cut at half with `FF D9` appended, the middle 30 %
+/// removed, the last 40 % zeroed with the end marker kept.
+fn corrupt_jpegs(j: &[u8]) -> Vec<(&'static str, Vec<u8>)> {
+    let n = j.len();
+    let mut zeroed = j.to_vec();
+    zeroed[n * 60 / 100..n - 2].fill(0);
+    vec![
+        ("JPEG cut at 50 % with FF D9 appended", [&j[..n / 2], &[0xFF, 0xD9][..]].concat()),
+        ("JPEG with its middle 30 % removed", [&j[..n * 35 / 100], &j[n * 65 / 100..]].concat()),
+        ("JPEG with its last 40 % zeroed, end marker kept", zeroed),
+    ]
+}
+
+/// (offset, type, length) of each PNG chunk.
+fn png_chunks(p: &[u8]) -> Vec<(usize, [u8; 4], usize)> {
+    let mut out = Vec::new();
+    let mut i = 8;
+    while i + 8 <= p.len() {
+        let len = u32::from_be_bytes(p[i..i + 4].try_into().unwrap()) as usize;
+        out.push((i, p[i + 4..i + 8].try_into().unwrap(), len));
+        i += 12 + len;
+    }
+    out
+}
+
+/// The PNG counterparts: IDAT bytes flipped (with and without a matching CRC), and IEND or
+/// IDAT missing.
+fn corrupt_pngs(p: &[u8]) -> Vec<(&'static str, Vec<u8>)> {
+    let chunks = png_chunks(p);
+    let (idat, _, len) = *chunks.iter().find(|c| &c.1 == b"IDAT").unwrap();
+    let (iend, _, _) = *chunks.iter().find(|c| &c.1 == b"IEND").unwrap();
+    let mut flipped = p.to_vec();
+    flipped[idat + 8 + len / 2..idat + 8 + len / 2 + 16].iter_mut().for_each(|b| *b ^= 0x55);
+    let mut recrc = flipped.clone();
+    let crc = crc32(&recrc[idat + 4..idat + 8 + len]);
+    recrc[idat + 8 + len..idat + 12 + len].copy_from_slice(&crc.to_be_bytes());
+    vec![
+        ("PNG with a corrupt IDAT", flipped),
+        ("PNG with a corrupt IDAT and a matching CRC", recrc),
+        ("PNG without IEND", p[..iend].to_vec()),
+        ("PNG without IDAT", [&p[..idat], &p[iend..]].concat()),
+    ]
+}
+
+/// #24 item 5: every corruption gets a 400 naming the image (before, the JPEG ones got 200
+/// with different actions), and the intact images still decode to the same answer.
+#[tokio::test]
+async fn corrupt_jpegs_and_pngs_get_a_400_naming_the_image() {
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let c = reqwest::Client::new();
+        let url = format!("{}/v1/predict", s.rest);
+        let full_jpeg = jpeg(224, 224);
+        let body = |jpeg: &[u8], png: &[u8]| with(|b| b["images"] = json!([{"jpeg": b64(jpeg)}, {"png": b64(png)}]));
+        let (status, intact) = send(&c, &url, &body(&full_jpeg, &png(224, 224, 2))).await;
+        assert_eq!(status, 200, "{intact}");
+        let mut n = 0;
+        for (name, broken) in corrupt_jpegs(&full_jpeg) {
+            let (status, v) = send(&c, &url, &body(&broken, &png(224, 224, 2))).await;
+            check(name, status, &v, &bad("images[0]"));
+            assert!(v["error"]["message"].as_str().unwrap_or("").contains("corrupt JPEG"), "{name}: {v}");
+            n += 1;
+        }
+        for (name, broken) in corrupt_pngs(&png(224, 224, 2)) {
+            let (status, v) = send(&c, &url, &body(&full_jpeg, &broken)).await;
+            check(name, status, &v, &bad("images[1]"));
+            n += 1;
+        }
+        assert_eq!(n, 7);
+        let mut g = grpc_client(&s).await;
+        for (name, broken) in corrupt_jpegs(&full_jpeg) {
+            let e = g.predict(pb::PredictRequest { observation: Some(obs_with(|o| o.images[1] = encoded(pb::ImageFormat::Jpeg, broken))) }).await.unwrap_err();
+            assert_eq!((e.code(), grpc_field(&e)), (tonic::Code::InvalidArgument, Some("images[1]")), "gRPC {name}: {e:?}");
+        }
+        let (status, again) = send(&c, &url, &body(&full_jpeg, &png(224, 224, 2))).await;
+        assert_eq!((status, action_bits(&again)), (200, action_bits(&intact)));
+    })
+    .await
+}
+
+/// An RGBA PNG: a pattern, or (`flat`) all zeros, which compresses ~250:1.
+fn rgba_png(w: u32, h: u32, flat: bool) -> Vec<u8> {
+    let pixel = |x: u32, y: u32| if flat { image::Rgba([0; 4]) } else { image::Rgba([(x * 3) as u8, (y * 5) as u8, (x ^ y) as u8, 255]) };
+    let img = image::RgbaImage::from_fn(w, h, pixel);
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// `VmRSS` or `VmHWM` of a process, in kB.
+fn proc_kb(pid: u32, key: &str) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let line = status.lines().find(|l| l.starts_with(key)).unwrap_or_else(|| panic!("no {key}"));
+    line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).unwrap()
+}
+
+/// Samples the server's VmRSS every 5 ms while `f` runs; returns f's output and the peak, in kB.
+async fn peak_rss<T>(pid: u32, f: impl std::future::Future<Output = T>) -> (T, u64) {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    let sampler = std::thread::spawn(move || {
+        let mut peak = 0;
+        // At most 120 s of samples.
+        for _ in 0..24_000 {
+            peak = peak.max(proc_kb(pid, "VmRSS:"));
+            if flag.load(std::sync::atomic::Ordering::Relaxed) {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        peak
+    });
+    let out = f.await;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    (out, sampler.join().unwrap())
+}
+
+/// Posts `body` 16 times at once; the statuses, bodies and latencies.
+async fn burst(url: &str, body: &Value) -> Vec<(u16, Value, std::time::Duration)> {
+    let c = reqwest::Client::new();
+    let tasks: Vec<_> = (0..16)
+        .map(|_| {
+            let (c, url, body) = (c.clone(), url.to_string(), body.clone());
+            tokio::spawn(async move {
+                let t = std::time::Instant::now();
+                let (status, v) = post(&c, &url, &body).await;
+                (status, v, t.elapsed())
+            })
+        })
+        .collect();
+    let mut out = Vec::new();
+    for t in tasks {
+        out.push(t.await.unwrap());
+    }
+    out
+}
+
+/// #24 item 4: an 85 KB PNG whose header says 4096x4096 RGBA gets a fast 400 naming the
+/// image and the limit (before: accepted, 16 such requests took RSS to 2 GB); 16 concurrent
+/// requests with two images of the largest allowed size are answered with peak RSS under
+/// baseline + 512 MB; the limit is exact and holds for raw images too.
+#[tokio::test]
+async fn images_over_max_image_pixels_get_a_fast_400_and_decoding_stays_bounded() {
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let c = reqwest::Client::new();
+        let url = format!("{}/v1/predict", s.rest);
+        assert_eq!(post(&c, &url, &predict_body()).await.0, 200);
+        let baseline = proc_kb(s.pid(), "VmRSS:");
+
+        let huge = rgba_png(4096, 4096, true);
+        assert!(huge.len() < 1 << 20, "a small body: {} bytes", huge.len());
+        let body = |png: &[u8]| with(|b| b["images"] = json!([{"png": b64(png)}, {"png": b64(png)}]));
+        let Req::Json(huge_body) = body(&huge) else { unreachable!() };
+        let (answers, huge_peak) = peak_rss(s.pid(), burst(&url, &huge_body)).await;
+        for (status, v, t) in &answers {
+            check("4096x4096 RGBA PNG", *status, v, &bad("images[0]"));
+            assert!(v["error"]["message"].as_str().unwrap_or("").contains("max_image_pixels"), "{v}");
+            assert!(*t < std::time::Duration::from_secs(2), "a refusal took {t:?}");
+        }
+        let huge_ms = answers.iter().map(|a| a.2.as_millis()).max().unwrap_or(0);
+
+        // The largest allowed (1280x1024 RGBA, the default max_image_pixels), then one row more.
+        let Req::Json(max_body) = body(&rgba_png(1280, 1024, false)) else { unreachable!() };
+        let (answers, peak) = peak_rss(s.pid(), burst(&url, &max_body)).await;
+        assert!(answers.iter().all(|a| a.0 == 200), "{:?}", answers.iter().map(|a| (a.0, a.1.to_string())).collect::<Vec<_>>());
+        let max_ms = answers.iter().map(|a| a.2.as_millis()).max().unwrap_or(0);
+        let hwm = proc_kb(s.pid(), "VmHWM:");
+        eprintln!(
+            "RSS baseline {} MB; peak during 16x2 4096x4096 refusals {} MB (slowest {huge_ms} ms); during 16x2 1280x1024 RGBA {} MB (slowest {max_ms} ms); VmHWM {} MB",
+            baseline / 1024,
+            huge_peak / 1024,
+            peak / 1024,
+            hwm / 1024
+        );
+        assert!(peak < baseline + 512 * 1024, "peak RSS {peak} kB over baseline {baseline} kB + 512 MB");
+        let (status, v) = send(&c, &url, &body(&rgba_png(1280, 1025, true))).await;
+        check("1280x1025 PNG", status, &v, &bad("images[0]"));
+        let raw = vec![0u8; 1145 * 1145 * 3];
+        let (status, v) = send(&c, &url, &with(|b| b["images"][0] = json!({"raw": b64(&raw), "height": 1145, "width": 1145, "channels": 3}))).await;
+        check("raw 1145x1145", status, &v, &bad("images[0].height"));
+        assert!(v["error"]["message"].as_str().unwrap_or("").contains("max_image_pixels"), "{v}");
+    })
+    .await
+}
+
+/// `max_image_pixels` and `max_concurrent_decodes` come from `[limits]`; 0 is refused at start.
+#[tokio::test]
+async fn the_image_limits_are_configurable() {
+    bounded(async {
+        let s = Server::demo_with("[limits]\nmax_image_pixels = 50176\nmax_concurrent_decodes = 1").ready().await;
+        let c = reqwest::Client::new();
+        let url = format!("{}/v1/predict", s.rest);
+        assert_eq!(post(&c, &url, &predict_body()).await.0, 200, "224x224 = 50176 fits");
+        let (status, v) = send(&c, &url, &with(|b| b["images"][1] = json!({"png": b64(&png(225, 224, 2))}))).await;
+        check("225x224 over a 50176-pixel limit", status, &v, &bad("images[1]"));
+        let answers = burst(&url, &predict_body()).await;
+        assert!(answers.iter().all(|a| a.0 == 200), "one decode at a time still serves a burst");
+        let toml = format!("[limits]\nmax_concurrent_decodes = 0\n{DEMO_MODEL}");
+        let f = tempfile::Builder::new().suffix(".toml").tempfile().unwrap();
+        std::fs::write(f.path(), toml).unwrap();
+        let out = std::process::Command::new(BIN).args(["serve", "--check", "--config"]).arg(f.path()).output().unwrap();
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("max_concurrent_decodes"), "{}", String::from_utf8_lossy(&out.stderr));
     })
     .await
 }

@@ -85,3 +85,10 @@ async fn plain_serve_starts_the_demo_on_the_default_ports() {
     })
     .await
 }
+
+/// `VLA_SERVE_BLAS=` (empty, as containers write to unset it) means no BLAS, not a usage error.
+#[test]
+fn an_empty_blas_variable_means_none() {
+    let out = Command::new(BIN).args(["serve", "--check"]).env("VLA_SERVE_BLAS", "").env_remove("VLA_SERVE_CONFIG").output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}

@@ -44,8 +44,9 @@ async fn the_default_deadline_skips_a_session_frame_before_compute() {
         let mut g = grpc_client(&s).await;
         let started = std::time::Instant::now();
         let mut out = g.session(tokio_stream::iter(vec![observation(0)])).await.unwrap().into_inner();
-        let e = out.next().await.unwrap().unwrap_err();
-        assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e:?}");
+        // The frame is answered in the stream with its error; the stream stays open.
+        let e = out.next().await.unwrap().unwrap().error.expect("a per-frame error");
+        assert_eq!(e.code, "deadline_exceeded", "{e:?}");
         assert!(started.elapsed() < Duration::from_millis(900), "answered after {:?}", started.elapsed());
         let text = wait_for_metric(&s, "vla_dropped_total{model=\"demo\",reason=\"deadline\"} 1").await;
         assert!(!text.contains("vla_batch_size_count"), "nothing was computed:\n{text}");

@@ -145,12 +145,12 @@ async fn grpc_errors_carry_the_matching_codes() {
         o.images[0] = pb::Image { data: Some(pb::image::Data::Raw(pb::RawImage { data: vec![0; 10], height: 224, width: 224, channels: 3 })) };
         let e = g.predict(pb::PredictRequest { observation: Some(o) }).await.unwrap_err();
         assert!(e.message().contains("images[0].raw"), "{}", e.message());
-        // A bad frame ends a session with its status.
+        // A bad frame in a session is answered in the stream with the same code's name.
         let mut bad = observation(1);
         bad.instruction.clear();
         let mut out = g.session(tokio_stream::iter(vec![observation(0), bad])).await.unwrap().into_inner();
-        assert!(out.next().await.unwrap().is_ok());
-        assert_eq!(out.next().await.unwrap().unwrap_err().code(), tonic::Code::InvalidArgument);
+        assert!(out.next().await.unwrap().unwrap().error.is_none());
+        assert_eq!(out.next().await.unwrap().unwrap().error.map(|e| e.code), Some("invalid_argument".to_string()));
         // And the server still answers.
         assert!(g.predict(pb::PredictRequest { observation: Some(observation(0)) }).await.is_ok());
     })
@@ -289,10 +289,49 @@ async fn predict_offline_over_grpc_and_over_rest_give_identical_answers() {
     .await
 }
 
+/// `predict --server` at the REST port, or at a REST URL, says so and names the gRPC address.
+#[tokio::test]
+async fn predict_server_at_the_rest_port_names_the_grpc_address() {
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let fixtures = repo_root().join("tests/fixtures/openvla-oft");
+        let run = |server: String| {
+            let out = std::process::Command::new(BIN)
+                .args(["predict", "--server", &server, "--instruction", INSTRUCTION, "--proprio", "0,0,0,0,0,0,0,0", "--image"])
+                .arg(fixtures.join("obs0_primary.png"))
+                .arg("--image")
+                .arg(fixtures.join("obs0_wrist.png"))
+                .output()
+                .unwrap();
+            assert!(!out.status.success(), "{server}");
+            String::from_utf8_lossy(&out.stderr).into_owned()
+        };
+        let err = run(s.rest.clone());
+        assert!(err.contains("REST port") && err.contains("grpc_addr") && !err.contains("compression flag: 123\n"), "{err}");
+        let err = run(format!("{}/v1/predict", s.rest));
+        assert!(err.contains("`/v1/predict` is a REST path") && err.contains("grpc_addr"), "{err}");
+        // The right address still works.
+        assert!(std::process::Command::new(BIN)
+            .args(["predict", "--server", &s.grpc, "--instruction", INSTRUCTION, "--proprio", "0,0,0,0,0,0,0,0", "--image"])
+            .arg(fixtures.join("obs0_primary.png"))
+            .arg("--image")
+            .arg(fixtures.join("obs0_wrist.png"))
+            .output()
+            .unwrap()
+            .status
+            .success());
+    })
+    .await
+}
+
 #[tokio::test]
 async fn the_python_grpcio_client_runs_a_control_loop() {
     if !have("python3", &["-c", "import grpc, grpc_tools"]) {
-        eprintln!("notice: python3 grpcio/grpcio-tools not installed (pip install grpcio grpcio-tools); skipping the Python client test");
+        vla_testkit::skip(
+            "Python client control loop",
+            "python3 grpcio/grpcio-tools not installed (pip install grpcio grpcio-tools)",
+            vla_testkit::Missing::Installable,
+        );
         return;
     }
     bounded(async {
@@ -305,6 +344,80 @@ async fn the_python_grpcio_client_runs_a_control_loop() {
         assert_eq!(v["steps"], 5);
         assert_eq!(v["in_order"], true);
         assert_eq!(v["shapes"], json!([[8, 7]]));
+    })
+    .await
+}
+
+/// #24 item 8: a bad frame (NaN proprio, unknown model, empty instruction) is answered in the
+/// stream with `error` naming code and field, and the frames after it are served with exactly
+/// the actions a unary Predict gives for them.
+#[tokio::test]
+async fn a_bad_frame_in_a_session_is_answered_in_the_stream_and_the_session_goes_on() {
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let mut g = grpc_client(&s).await;
+        let good = |t: u64| {
+            let mut o = observation(t);
+            o.proprio = proprio(t as f32 * 0.01);
+            o
+        };
+        let mut nan = good(1);
+        nan.proprio[3] = f32::NAN;
+        let mut unknown = good(2);
+        unknown.model = "nope".into();
+        let mut empty = good(4);
+        empty.instruction.clear();
+        let frames = vec![good(0), nan, unknown, good(3), empty, good(5)];
+        let want_errors = [(1, "invalid_argument", "proprio[3]"), (2, "not_found", "model"), (4, "invalid_argument", "instruction")];
+        let mut out = g.session(tokio_stream::iter(frames)).await.unwrap().into_inner();
+        let mut chunks = Vec::new();
+        for _ in 0..10 {
+            match out.next().await {
+                Some(c) => chunks.push(c.unwrap_or_else(|e| panic!("the stream ended with {e:?} after {} chunks", chunks.len()))),
+                None => break,
+            }
+        }
+        assert_eq!(chunks.iter().map(|c| c.timestep).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 5], "one answer per frame, in order");
+        for (t, code, field) in want_errors {
+            let c = &chunks[t as usize];
+            let e = c.error.as_ref().unwrap_or_else(|| panic!("frame {t} has no error: {c:?}"));
+            assert_eq!((e.code.as_str(), e.field.as_str()), (code, field), "frame {t}: {e:?}");
+            assert!(e.message.contains(field), "frame {t}: {}", e.message);
+            assert!(c.actions.is_empty() && c.shape.is_empty(), "frame {t} carries no actions: {c:?}");
+        }
+        for t in [0u64, 3, 5] {
+            let c = &chunks[t as usize];
+            assert!(c.error.is_none(), "frame {t}: {:?}", c.error);
+            let unary = g.predict(pb::PredictRequest { observation: Some(good(t)) }).await.unwrap().into_inner().chunk.unwrap();
+            assert_eq!(chunk_bits(c), chunk_bits(&unary), "frame {t} after the bad ones");
+        }
+    })
+    .await
+}
+
+#[tokio::test]
+async fn the_python_client_reports_a_bad_frame_and_carries_on() {
+    if !have("python3", &["-c", "import grpc, grpc_tools"]) {
+        vla_testkit::skip(
+            "Python client bad frame",
+            "python3 grpcio/grpcio-tools not installed (pip install grpcio grpcio-tools)",
+            vla_testkit::Missing::Installable,
+        );
+        return;
+    }
+    bounded(async {
+        let s = Server::demo().ready().await;
+        let script = repo_root().join("clients/python/vla_client.py");
+        let server = s.grpc.trim_start_matches("http://").to_string();
+        let out = tokio::process::Command::new("python3").arg(script).args(["--server", &server, "--steps", "4", "--bad-frame", "1"]).output().await.unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{stderr}");
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!((v["steps"].as_u64(), v["in_order"].as_bool()), (Some(4), Some(true)), "{v}");
+        assert_eq!(v["errors"].as_array().map(|e| e.len()), Some(1), "{v}");
+        let e = &v["errors"][0];
+        assert_eq!((e["timestep"].as_u64(), e["code"].as_str(), e["field"].as_str()), (Some(1), Some("invalid_argument"), Some("proprio[0]")), "{v}");
+        assert!(stderr.contains("frame 1: invalid_argument: proprio[0]"), "{stderr}");
     })
     .await
 }

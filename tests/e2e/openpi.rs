@@ -180,3 +180,110 @@ async fn pi0_serves_over_rest_and_grpc_with_a_masked_camera() {
     })
     .await
 }
+
+fn server_with(limits: &str) -> Server {
+    let tiny = fixture_dir("pi0").join("tiny");
+    Server::with_config_args(
+        &format!("{limits}\n[[models]]\nname = \"pi0\"\nfamily = \"pi0\"\ncheckpoint = \"{}\"\n[models.uaor]\nenabled = false\n", tiny.display()),
+        &["--openpi-addr", "127.0.0.1:0"],
+    )
+}
+
+/// The error of a text frame: (code, field, message).
+async fn text_error(ws: &mut Socket, name: &str) -> (String, String, String) {
+    match ws.next().await.unwrap().unwrap() {
+        Message::Text(t) => {
+            let e: Json = serde_json::from_str(&t).unwrap();
+            let s = |k: &str| e["error"][k].as_str().unwrap_or_default().to_string();
+            (s("code"), s("field"), s("message"))
+        }
+        other => panic!("{name}: expected a text error frame, got {other:?}"),
+    }
+}
+
+/// #24 item 8: errors name the openpi keys the client sent (not REST's `instruction`,
+/// `proprio[0]`, `images[0].height`), trailing bytes after the msgpack map and non-finite
+/// float images are refused, and the socket keeps serving the same answer.
+#[tokio::test]
+async fn openpi_errors_name_openpi_keys_and_refuse_trailing_bytes_and_non_finite_images() {
+    bounded(async {
+        let s = server().ready().await;
+        let (mut ws, _) = tokio_tungstenite::connect_async(s.openpi.clone().unwrap().replace("http://", "ws://")).await.unwrap();
+        binary(&mut ws).await;
+        let exp = fixture_expected("pi0");
+        let obs = &exp["observations"][0];
+        let good = libero_obs(obs, vec![("seed", Value::from(7u64))]);
+        ws.send(Message::Binary(pack(&good).into())).await.unwrap();
+        let before = actions(&binary(&mut ws).await);
+        let f32_image = |v: f32| f32_array(&vec![v; 8 * 8 * 3], &[8, 8, 3]);
+        let mut state = obs["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect::<Vec<_>>();
+        state[2] = f32::NAN;
+        let big = ndarray("|u1", &[1145, 1145, 3], vec![0; 1145 * 1145 * 3]);
+        let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+            ("empty prompt", pack(&libero_obs(obs, vec![("prompt", Value::from(""))])), "prompt"),
+            ("NaN state", pack(&libero_obs(obs, vec![("observation/state", f32_array(&state, &[state.len()]))])), "observation/state[2]"),
+            ("short state", pack(&libero_obs(obs, vec![("observation/state", f32_array(&[0.0; 3], &[3]))])), "observation/state"),
+            ("image over max_image_pixels", pack(&libero_obs(obs, vec![("observation/image", big)])), "observation/image"),
+            ("NaN float image", pack(&libero_obs(obs, vec![("observation/wrist_image", f32_image(f32::NAN))])), "observation/wrist_image"),
+            ("+Inf float image", pack(&libero_obs(obs, vec![("observation/image", f32_image(f32::INFINITY))])), "observation/image"),
+            ("-Inf float image", pack(&libero_obs(obs, vec![("observation/wrist_image", f32_image(f32::NEG_INFINITY))])), "observation/wrist_image"),
+            ("trailing bytes", [pack(&good), b"garbage".to_vec()].concat(), "body"),
+            ("a second msgpack value", [pack(&good), pack(&Value::from(1))].concat(), "body"),
+        ];
+        for (name, frame, field) in cases {
+            ws.send(Message::Binary(frame.into())).await.unwrap();
+            let (code, got, message) = text_error(&mut ws, name).await;
+            assert_eq!((code.as_str(), got.as_str()), ("invalid_argument", field), "{name}: {message}");
+            assert!(message.starts_with(&format!("{field}:")), "{name}: {message}");
+            for rest in ["instruction", "proprio", "images["] {
+                assert!(!message.contains(rest), "{name} names the REST field `{rest}`: {message}");
+            }
+        }
+        ws.send(Message::Binary(pack(&good).into())).await.unwrap();
+        assert_eq!(actions(&binary(&mut ws).await), before, "same answer after the errors");
+        ws.close(None).await.unwrap();
+    })
+    .await
+}
+
+/// #24 item 8: a frame over `max_request_bytes` is answered with close code 1009 and a reason
+/// (before: the TCP connection dropped with no close frame), and the endpoint keeps serving.
+#[tokio::test]
+async fn an_oversized_openpi_frame_is_closed_with_1009_and_a_reason() {
+    bounded(async {
+        let s = server_with("[limits]\nmax_request_bytes = 1048576").ready().await;
+        let url = s.openpi.clone().unwrap().replace("http://", "ws://");
+        for size in [2 << 20, 8 << 20] {
+            let (ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+            let (mut tx, mut rx) = ws.split();
+            let meta = rx.next().await.unwrap().unwrap();
+            assert!(matches!(meta, Message::Binary(_)));
+            // The server stops reading mid-frame, so the send may never finish: run it aside.
+            let sender = tokio::spawn(async move {
+                let _ = tx.send(Message::Binary(vec![0x80u8; size].into())).await;
+                tx
+            });
+            let mut close = None;
+            for _ in 0..4 {
+                match tokio::time::timeout(std::time::Duration::from_secs(10), rx.next()).await {
+                    Ok(Some(Ok(Message::Close(c)))) => {
+                        close = c;
+                        break;
+                    }
+                    Ok(Some(Ok(_))) => continue,
+                    other => panic!("{size} bytes: expected a close frame, got {other:?}"),
+                }
+            }
+            let close = close.unwrap_or_else(|| panic!("{size} bytes: no close frame"));
+            assert_eq!(u16::from(close.code), 1009, "{close:?}");
+            assert!(close.reason.contains("1048576") && close.reason.contains("max_request_bytes"), "{close:?}");
+            sender.abort();
+        }
+        let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+        binary(&mut ws).await;
+        let exp = fixture_expected("pi0");
+        ws.send(Message::Binary(pack(&libero_obs(&exp["observations"][0], vec![])).into())).await.unwrap();
+        actions(&binary(&mut ws).await);
+    })
+    .await
+}

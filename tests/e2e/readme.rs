@@ -113,7 +113,8 @@ async fn every_readme_shell_example_runs_as_written() {
 
 #[test]
 fn blocks_keep_their_markers_and_line_numbers() {
-    let md = "text\n<!-- readme-test: skip (slow) -->\n\n```sh\necho a\n```\nprose\n```sh\necho b\n```\n<!-- readme-test: skip (x) -->\nprose\n```sh\necho c\n```\n";
+    let md =
+        "text\n<!-- readme-test: skip (slow) -->\n\n```sh\necho a\n```\nprose\n```sh\necho b\n```\n<!-- readme-test: skip (x) -->\nprose\n```sh\necho c\n```\n";
     let b = blocks(md);
     assert_eq!(b.len(), 3);
     assert_eq!((b[0].marker.as_deref(), b[0].script.as_str(), b[0].line), (Some("<!-- readme-test: skip (slow) -->"), "echo a\n", 4));

@@ -54,7 +54,15 @@ impl SampleState {
             p.validate_for(num_layers)?;
         }
         let window = req.params.as_ref().map_or((0, 0), |p| p.window_for(num_layers));
-        let mut state = Self { params: req.params, trace: req.trace, window, marked: vec![false; num_layers], triggered: vec![false; num_layers], entropy: vec![None; num_layers], fired: false };
+        let mut state = Self {
+            params: req.params,
+            trace: req.trace,
+            window,
+            marked: vec![false; num_layers],
+            triggered: vec![false; num_layers],
+            entropy: vec![None; num_layers],
+            fired: false,
+        };
         state.plan_fixed_triggers(num_layers);
         Ok(state)
     }
@@ -117,8 +125,11 @@ impl SampleState {
     }
 
     fn trace(&self) -> Option<Trace> {
-        self.trace
-            .then(|| Trace { layers: (0..self.marked.len()).map(|l| LayerTrace { layer: l, entropy: self.entropy[l], triggered: self.triggered[l], injected: self.marked[l] }).collect() })
+        self.trace.then(|| Trace {
+            layers: (0..self.marked.len())
+                .map(|l| LayerTrace { layer: l, entropy: self.entropy[l], triggered: self.triggered[l], injected: self.marked[l] })
+                .collect(),
+        })
     }
 }
 

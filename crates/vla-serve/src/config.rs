@@ -40,6 +40,19 @@ pub struct ServerConfig {
     pub openpi_model: Option<String>,
     /// gRPC reflection without the token even when `auth_token` is set (default: it needs it).
     pub open_reflection: bool,
+    /// Open connections on all listeners together, and per client address; over either,
+    /// a new connection gets a fast refusal (HTTP: a JSON 503; gRPC: closed).
+    pub max_connections: usize,
+    pub max_connections_per_client: usize,
+    /// HTTP: a request's headers must arrive within this, and a kept-alive connection must
+    /// start its next request within it (hyper's one timer for both).
+    pub header_read_timeout_ms: u64,
+    /// HTTP: a request body must arrive within this.
+    pub body_read_timeout_ms: u64,
+    /// gRPC (and its TLS handshake): a connection that sends nothing for this long is closed;
+    /// the server pings every `grpc_keepalive_ms`, so a live client always answers.
+    pub grpc_idle_timeout_ms: u64,
+    pub grpc_keepalive_ms: u64,
 }
 
 impl Default for ServerConfig {
@@ -54,6 +67,12 @@ impl Default for ServerConfig {
             openpi_addr: None,
             openpi_model: None,
             open_reflection: false,
+            max_connections: 1024,
+            max_connections_per_client: 256,
+            header_read_timeout_ms: 10_000,
+            body_read_timeout_ms: 30_000,
+            grpc_idle_timeout_ms: 60_000,
+            grpc_keepalive_ms: 20_000,
         }
     }
 }

@@ -26,7 +26,10 @@ pub async fn read_body(app: &App, headers: &HeaderMap, body: Body) -> ServeResul
         }
         return Err(too_large());
     }
-    axum::body::to_bytes(body, limit).await.map_err(|_| too_large())
+    match tokio::time::timeout(app.body_read_timeout, axum::body::to_bytes(body, limit)).await {
+        Ok(read) => read.map_err(|_| too_large()),
+        Err(_) => Err(ServeError::new(Code::RequestTimeout, format!("the request body did not arrive within {} ms", app.body_read_timeout.as_millis()))),
+    }
 }
 
 /// JSON into `T`; errors name the offending field's path.

@@ -244,7 +244,7 @@ pub fn observation(o: pb::Observation) -> ServeResult<(String, RequestInput)> {
 }
 
 fn layer_traces(t: &uaor::Trace) -> Vec<pb::LayerTrace> {
-    t.layers.iter().map(|l| pb::LayerTrace { layer: l.layer as u32, entropy: l.entropy, injected: l.injected }).collect()
+    t.layers.iter().map(|l| pb::LayerTrace { layer: l.layer as u32, entropy: l.entropy, injected: l.injected, triggered: l.triggered }).collect()
 }
 
 fn trace(t: &PolicyTrace) -> pb::Trace {
@@ -273,6 +273,7 @@ pub fn chunk(a: &Answer, timestep: u64, timestamp: f64) -> pb::ActionChunk {
         }),
         clipped: a.clipped as u32,
         ensembled_action: vec![],
+        error: None,
     }
 }
 
@@ -358,17 +359,18 @@ impl PolicyService for GrpcService {
         let out = async_stream(move |tx| async move {
             let mut ensemble = SessionEnsemble::default();
             while let Some(next) = inbound.next().await {
-                let result = match next {
+                // A frame that fails is answered in the stream; only a broken stream ends it.
+                let reply = match next {
                     // A client that hangs up mid-frame drops the frame's job: the engine skips
                     // a job nobody awaits.
                     Ok(obs) => tokio::select! {
-                        r = session_step(&app, obs, &mut ensemble) => r,
+                        c = session_frame(&app, obs, &mut ensemble) => Ok(c),
                         _ = tx.closed() => break,
                     },
                     Err(status) => Err(status),
                 };
-                let failed = result.is_err();
-                if tx.send(result).await.is_err() || failed {
+                let broken = reply.is_err();
+                if tx.send(reply).await.is_err() || broken {
                     break;
                 }
             }
@@ -388,9 +390,25 @@ impl PolicyService for GrpcService {
     }
 }
 
-/// One frame of a session; the stream's `grpc-timeout` bounds the whole session, so each
-/// frame gets the configured default deadline.
-async fn session_step(app: &App, obs: pb::Observation, ensemble: &mut SessionEnsemble) -> Result<pb::ActionChunk, Status> {
+/// One frame of a session: its chunk, or a chunk carrying the frame's error.
+async fn session_frame(app: &App, obs: pb::Observation, ensemble: &mut SessionEnsemble) -> pb::ActionChunk {
+    let (timestep, timestamp, model) = (obs.timestep, obs.timestamp, obs.model.clone());
+    match session_step(app, obs, ensemble).await {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::debug!(model = %model, timestep, code = e.code.as_str(), error = %e, "session frame failed");
+            pb::ActionChunk { model, timestep, timestamp, error: Some(frame_error(&e)), ..Default::default() }
+        }
+    }
+}
+
+fn frame_error(e: &ServeError) -> pb::FrameError {
+    pb::FrameError { code: e.code.as_str().into(), message: e.to_string(), field: e.field.clone().unwrap_or_default() }
+}
+
+/// The stream's `grpc-timeout` bounds the whole session, so each frame gets the configured
+/// default deadline.
+async fn session_step(app: &App, obs: pb::Observation, ensemble: &mut SessionEnsemble) -> ServeResult<pb::ActionChunk> {
     let (timestep, timestamp) = (obs.timestep, obs.timestamp);
     let (model, input) = observation(obs)?;
     let answer = app.predict(Some(&model), input, None, "grpc_session").await?;

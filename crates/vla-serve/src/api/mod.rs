@@ -6,6 +6,7 @@ pub mod act;
 pub mod body;
 pub mod dashboard;
 pub mod grpc;
+pub mod listen;
 pub mod openpi;
 pub mod rest;
 pub mod transport;

@@ -3,8 +3,9 @@
 //! whose numpy arrays travel as `{"__ndarray__": true, "data", "dtype", "shape"}`; `GET
 //! /healthz` answers "OK" on the same port. Only numeric dtypes are accepted (no pickle,
 //! no object arrays). A bad observation is answered with a text frame (the openpi client
-//! raises it as an error) and the connection stays open; an internal failure also closes
-//! it with 1011, as openpi does.
+//! raises it as an error) naming the openpi key at fault (`prompt`, `observation/state`,
+//! `observation/image`), and the connection stays open; an internal failure also closes it
+//! with 1011, as openpi does, and a frame over `max_request_bytes` with 1009.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -63,7 +64,8 @@ async fn session(mut ws: Ws, mut socket: WebSocket) {
             Some(Ok(Message::Binary(bytes))) => infer(&ws, &bytes, prev_total_ms).await,
             Some(Ok(Message::Text(_))) => Err(ServeError::invalid("body", "expected a binary msgpack frame")),
             Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
-            Some(Ok(Message::Close(_))) | Some(Err(_)) | None => return,
+            Some(Err(e)) => return refuse_frame(&mut socket, &e, ws.app.limits.max_request_bytes).await,
+            Some(Ok(Message::Close(_))) | None => return,
         };
         let sent = match reply {
             Ok(frame) => socket.send(Message::Binary(frame.into())).await,
@@ -76,6 +78,31 @@ async fn session(mut ws: Ws, mut socket: WebSocket) {
     }
     let bye = CloseFrame { code: axum::extract::ws::close_code::AWAY, reason: "server shutting down".into() };
     let _ = socket.send(Message::Close(Some(bye))).await;
+}
+
+/// A frame the socket could not read: over the size limit it is closed with 1009 and the
+/// reason (the client's frame is not read further); otherwise the connection just ends.
+async fn refuse_frame(socket: &mut WebSocket, e: &axum::Error, limit: usize) {
+    if !is_too_large(e) {
+        tracing::debug!(error = %e, "openpi: websocket read failed");
+        return;
+    }
+    let reason = format!("message too large: the limit is {limit} bytes (max_request_bytes)");
+    let close = CloseFrame { code: axum::extract::ws::close_code::SIZE, reason: reason.into() };
+    let _ = socket.send(Message::Close(Some(close))).await;
+}
+
+/// tungstenite's `Capacity` error (frame or message over the limit), found by its text:
+/// axum does not re-export the type.
+fn is_too_large(e: &(dyn std::error::Error + 'static)) -> bool {
+    let mut cur = Some(e);
+    while let Some(err) = cur {
+        if err.to_string().starts_with("Space limit exceeded") {
+            return true;
+        }
+        cur = err.source();
+    }
+    false
 }
 
 /// The error as JSON text (the client raises it); internal errors also close with 1011.
@@ -102,10 +129,14 @@ fn metadata(ws: &Ws) -> Value {
 }
 
 async fn infer(ws: &Ws, bytes: &[u8], prev_total_ms: Option<f64>) -> ServeResult<Vec<u8>> {
-    let obs = rmpv::decode::read_value(&mut &bytes[..]).map_err(|e| ServeError::invalid("body", format!("not msgpack: {e}")))?;
-    let input = observation(&obs)?;
+    let mut rest = bytes;
+    let obs = rmpv::decode::read_value(&mut rest).map_err(|e| ServeError::invalid("body", format!("not msgpack: {e}")))?;
+    if !rest.is_empty() {
+        return Err(ServeError::invalid("body", format!("{} trailing bytes after the msgpack observation", rest.len())));
+    }
+    let (input, keys) = observation(&obs)?;
     let t = Instant::now();
-    let answer = ws.app.predict(ws.model.as_deref(), input, None, "openpi").await?;
+    let answer = ws.app.predict(ws.model.as_deref(), input, None, "openpi").await.map_err(|e| keys.rename(e))?;
     Ok(pack(&response(&answer, t.elapsed().as_secs_f64() * 1e3, prev_total_ms)))
 }
 
@@ -152,14 +183,51 @@ const CAMERA_KEYS: [&[&str]; 3] = [
     &["observation/right_wrist_image", "image/right_wrist_0_rgb"],
 ];
 
+/// The openpi keys one observation used, to name them in errors found past this module.
+struct Keys {
+    cameras: Vec<&'static str>,
+    state: &'static str,
+}
+
+impl Keys {
+    /// The shared decoder's field (`instruction`, `images[1].height`, `proprio[3]`) as the
+    /// openpi key the client sent (`prompt`, `observation/wrist_image`, `observation/state[3]`).
+    fn rename(&self, mut e: ServeError) -> ServeError {
+        let Some(field) = e.field.take() else { return e };
+        e.field = Some(self.key(&field));
+        e
+    }
+
+    fn key(&self, field: &str) -> String {
+        let missing = || CAMERA_KEYS.get(self.cameras.len()).map_or(CAMERA_KEYS[0][0], |k| k[0]);
+        let camera = |i: usize| self.cameras.get(i).copied().unwrap_or_else(missing);
+        if field == "instruction" {
+            return "prompt".into();
+        }
+        if field == "images" {
+            return missing().into();
+        }
+        if let Some(rest) = field.strip_prefix("images[") {
+            return rest.split(']').next().and_then(|i| i.parse().ok()).map_or_else(|| missing().to_string(), |i| camera(i).to_string());
+        }
+        match field.strip_prefix("proprio") {
+            Some(index) => format!("{}{index}", self.state),
+            None => field.to_string(),
+        }
+    }
+}
+
 /// An openpi observation (LIBERO or DROID keys, or the model's own camera names under
-/// `image`) as the shared request input.
-fn observation(obs: &Value) -> ServeResult<RequestInput> {
+/// `image`) as the shared request input, and the keys it used.
+fn observation(obs: &Value) -> ServeResult<(RequestInput, Keys)> {
     let map = obs.as_map().ok_or_else(|| ServeError::invalid("body", "the observation must be a msgpack map"))?;
-    let mut images = Vec::new();
+    let (mut images, mut cameras) = (Vec::new(), Vec::new());
     for keys in CAMERA_KEYS {
         match keys.iter().find_map(|k| lookup(map, k).map(|v| (*k, v))) {
-            Some((k, v)) => images.push(image(v, k)?),
+            Some((k, v)) => {
+                images.push(image(v, k)?);
+                cameras.push(k);
+            }
             None => break,
         }
     }
@@ -172,17 +240,20 @@ fn observation(obs: &Value) -> ServeResult<RequestInput> {
         None => None,
     };
     let noise = lookup(map, "noise").map(|v| floats(v, "noise")).transpose()?.unwrap_or_default();
-    Ok(RequestInput { instruction, images, proprio: state(map)?, seed, noise, ..Default::default() })
+    let (proprio, state) = state(map)?;
+    Ok((RequestInput { instruction, images, proprio, seed, noise, ..Default::default() }, Keys { cameras, state }))
 }
 
-/// `observation/state`, or DROID's joint positions followed by the gripper position.
-fn state(map: &[(Value, Value)]) -> ServeResult<Vec<f32>> {
+/// `observation/state`, or DROID's joint positions followed by the gripper position; and
+/// the key to name in errors.
+fn state(map: &[(Value, Value)]) -> ServeResult<(Vec<f32>, &'static str)> {
     if let Some(v) = lookup(map, "observation/state").or_else(|| lookup(map, "state")) {
-        return floats(v, "observation/state");
+        return Ok((floats(v, "observation/state")?, "observation/state"));
     }
-    match (lookup(map, "observation/joint_position"), lookup(map, "observation/gripper_position")) {
-        (Some(j), Some(g)) => Ok([floats(j, "observation/joint_position")?, floats(g, "observation/gripper_position")?].concat()),
-        _ => Ok(Vec::new()),
+    let key = "observation/joint_position";
+    match (lookup(map, key), lookup(map, "observation/gripper_position")) {
+        (Some(j), Some(g)) => Ok(([floats(j, key)?, floats(g, "observation/gripper_position")?].concat(), key)),
+        _ => Ok((Vec::new(), "observation/state")),
     }
 }
 
@@ -270,6 +341,15 @@ fn floats(v: &Value, field: &str) -> ServeResult<Vec<f32>> {
     Ok(elements(&ndarray(v, field)?).into_iter().map(|x| x as f32).collect())
 }
 
+/// A float image in [0, 1] as bytes; NaN or ±Inf is refused rather than turned into a pixel.
+fn float_pixels(a: &NdArray, field: &str) -> ServeResult<Vec<u8>> {
+    let values = elements(a);
+    match values.iter().position(|x| !x.is_finite()) {
+        Some(i) => Err(ServeError::invalid(field, format!("float image holds {} at element {i}; values must be finite, in [0, 1]", values[i]))),
+        None => Ok(values.into_iter().map(|x| (255.0 * x).clamp(0.0, 255.0) as u8).collect()),
+    }
+}
+
 /// An image as openpi's `_parse_image` takes it: uint8 or float in [0, 1], HWC or CHW.
 fn image(v: &Value, field: &str) -> ServeResult<ImageInput> {
     let a = ndarray(v, field)?;
@@ -280,7 +360,7 @@ fn image(v: &Value, field: &str) -> ServeResult<ImageInput> {
     };
     let values: Vec<u8> = match a.dtype {
         "|u1" => a.data.to_vec(),
-        "<f4" | "<f8" => elements(&a).into_iter().map(|x| (255.0 * x).clamp(0.0, 255.0) as u8).collect(),
+        "<f4" | "<f8" => float_pixels(&a, field)?,
         other => return Err(ServeError::invalid(field, format!("image dtype `{other}` is not uint8 or float"))),
     };
     let data = if chw { (0..h * w).flat_map(|p| (0..3).map(move |c| (c, p))).map(|(c, p)| values[c * h * w + p]).collect() } else { values };

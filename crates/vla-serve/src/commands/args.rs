@@ -52,8 +52,14 @@ pub struct KernelArgs {
     pub panels: Panels,
     /// A `cblas_sgemm` library (Intel MKL's `libmkl_rt.so.3`, OpenBLAS) for every CPU `Linear`
     /// and the attention core, instead of ours and candle's.
-    #[arg(long, global = true, env = "VLA_SERVE_BLAS")]
+    /// An empty value (`VLA_SERVE_BLAS=`) means none, as in a container that unsets it.
+    #[arg(long, global = true, env = "VLA_SERVE_BLAS", value_parser = any_path)]
     pub blas: Option<std::path::PathBuf>,
+}
+
+/// clap's own path parser refuses an empty value; here empty means "no BLAS".
+fn any_path(s: &str) -> Result<std::path::PathBuf, String> {
+    Ok(s.into())
 }
 
 fn parse_panels(s: &str) -> Result<Panels, String> {

@@ -44,7 +44,8 @@ fn observation(a: &PredictArgs, r: &RemoteArgs) -> anyhow::Result<pb::Observatio
 }
 
 /// What `--server` names: a gRPC endpoint; the usual mistake is the REST port or a REST URL.
-const GRPC_HINT: &str = "--server takes the server's gRPC address (`grpc_addr`, default http://127.0.0.1:50051; `serve` prints it as `listening rest=… grpc=…`)";
+const GRPC_HINT: &str =
+    "--server takes the server's gRPC address (`grpc_addr`, default http://127.0.0.1:50051; `serve` prints it as `listening rest=… grpc=…`)";
 
 async fn remote(a: &PredictArgs, r: &RemoteArgs, server: &str) -> anyhow::Result<Prediction> {
     let url = if server.contains("://") { server.to_string() } else { format!("http://{server}") };
@@ -99,7 +100,9 @@ fn prediction(c: pb::ActionChunk) -> anyhow::Result<Prediction> {
 }
 
 fn layers(l: Vec<pb::LayerTrace>) -> uaor::Trace {
-    uaor::Trace { layers: l.into_iter().map(|l| uaor::LayerTrace { layer: l.layer as usize, entropy: l.entropy, triggered: l.triggered, injected: l.injected }).collect() }
+    uaor::Trace {
+        layers: l.into_iter().map(|l| uaor::LayerTrace { layer: l.layer as usize, entropy: l.entropy, triggered: l.triggered, injected: l.injected }).collect(),
+    }
 }
 
 fn trace(t: pb::Trace) -> PolicyTrace {

@@ -141,7 +141,13 @@ mod tests {
 
     #[test]
     fn marks_only_deciding_layers_above_gamma() {
-        let t = Trace { layers: [0.9, 0.5, 0.95, 0.99].iter().enumerate().map(|(l, u)| LayerTrace { layer: l, entropy: Some(*u), triggered: false, injected: false }).collect() };
+        let t = Trace {
+            layers: [0.9, 0.5, 0.95, 0.99]
+                .iter()
+                .enumerate()
+                .map(|(l, u)| LayerTrace { layer: l, entropy: Some(*u), triggered: false, injected: false })
+                .collect(),
+        };
         let series = [t];
         let p = Plot { title: "a <b>", num_layers: 4, gamma: 0.8, window: (0, 2), series: &series };
         // Layer 3 is last: it has no next layer to trigger.

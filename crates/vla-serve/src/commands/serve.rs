@@ -14,6 +14,7 @@ use tonic_health::ServingStatus;
 
 use crate::api::grpc::pb::policy_service_server::PolicyServiceServer;
 use crate::api::grpc::{pb, GrpcService};
+use crate::api::listen::{grpc_incoming, serve_http, Gate};
 use crate::config::Config;
 use crate::engine::metrics::Metrics;
 use crate::engine::service::App;
@@ -78,7 +79,10 @@ async fn serve(cfg: Config) -> anyhow::Result<()> {
     };
     let metrics = Arc::new(Metrics::default());
     let engine = Engine::start(&cfg, metrics.clone())?;
-    let app = Arc::new(App { engine: engine.clone(), metrics, limits: cfg.limits.clone(), auth_token: cfg.auth_token()? });
+    let body_read_timeout = Duration::from_millis(cfg.server.body_read_timeout_ms);
+    let app = Arc::new(App { engine: engine.clone(), metrics, limits: cfg.limits.clone(), auth_token: cfg.auth_token()?, body_read_timeout });
+    let gate = Gate::new(&cfg.server);
+    tokio::spawn(gate.clone().trim_after_floods());
     crate::request::configure_images(&cfg.limits);
     let openpi = match cfg.server.openpi_addr {
         Some(addr) => Some(TcpListener::bind(addr).await.with_context(|| format!("binding the openpi endpoint on {addr}"))?),
@@ -95,13 +99,13 @@ async fn serve(cfg: Config) -> anyhow::Result<()> {
 
     let (stop_tx, stop_rx) = watch::channel(false);
     tokio::spawn(wait_for_signal(stop_tx));
-    let rest_task = tokio::spawn(serve_rest(rest, app.clone(), tls.clone(), stop_rx.clone()));
-    let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), tls, cfg.server.open_reflection, stop_rx.clone()));
+    let header_timeout = Duration::from_millis(cfg.server.header_read_timeout_ms);
+    let rest_task = tokio::spawn(serve_rest(rest, app.clone(), tls.clone(), (gate.clone(), header_timeout), stop_rx.clone()));
+    let grpc_task = tokio::spawn(serve_grpc(grpc, app.clone(), tls, (gate.clone(), &cfg.server).into(), stop_rx.clone()));
     if let Some(listener) = openpi {
         let router = crate::api::openpi::router(app.clone(), cfg.server.openpi_model.clone(), stop_rx.clone());
-        let stop = stop_rx.clone();
         // Sessions end themselves on stop (after their current answer); the drain covers REST/gRPC.
-        tokio::spawn(async move { axum::serve(listener, router).with_graceful_shutdown(stopped(stop)).await });
+        tokio::spawn(serve_http(listener, router, gate.clone(), header_timeout, stop_rx.clone()));
     }
     tokio::select! {
         r = drain(rest_task, grpc_task, stop_rx) => r?,
@@ -188,13 +192,39 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
-async fn serve_rest(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls::Tls>, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
+async fn serve_rest(
+    listener: TcpListener,
+    app: Arc<App>,
+    tls: Option<crate::tls::Tls>,
+    limits: (Arc<Gate>, Duration),
+    stop: watch::Receiver<bool>,
+) -> anyhow::Result<()> {
     let router = crate::api::rest::router(app);
+    let (gate, header_timeout) = limits;
     match tls {
-        Some(tls) => axum::serve(tls.rest_listener(listener)?, router).with_graceful_shutdown(stopped(stop)).await?,
-        None => axum::serve(listener, router).with_graceful_shutdown(stopped(stop)).await?,
+        Some(tls) => serve_http(tls.rest_listener(listener)?, router, gate, header_timeout, stop).await,
+        None => serve_http(listener, router, gate, header_timeout, stop).await,
     }
     Ok(())
+}
+
+/// gRPC's connection settings from `[server]`.
+struct GrpcLimits {
+    gate: Arc<Gate>,
+    idle: Duration,
+    keepalive: Duration,
+    open_reflection: bool,
+}
+
+impl From<(Arc<Gate>, &crate::config::ServerConfig)> for GrpcLimits {
+    fn from((gate, s): (Arc<Gate>, &crate::config::ServerConfig)) -> Self {
+        Self {
+            gate,
+            idle: Duration::from_millis(s.grpc_idle_timeout_ms),
+            keepalive: Duration::from_millis(s.grpc_keepalive_ms),
+            open_reflection: s.open_reflection,
+        }
+    }
 }
 
 /// The token check on a gRPC service; `open` lets everyone through.
@@ -208,7 +238,8 @@ fn token_check(app: Arc<App>, open: bool) -> impl Fn(tonic::Request<()>) -> Resu
     }
 }
 
-async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls::Tls>, open_reflection: bool, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
+async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls::Tls>, limits: GrpcLimits, stop: watch::Receiver<bool>) -> anyhow::Result<()> {
+    let open_reflection = limits.open_reflection;
     let limit = app.limits.max_request_bytes;
     let (health, health_svc) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
@@ -227,7 +258,9 @@ async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls
     // Reflection lists the services and messages: behind the token too, unless opened.
     let reflection = InterceptedService::new(reflection, token_check(app.clone(), open_reflection));
     let reflection_alpha = InterceptedService::new(reflection_alpha, token_check(app.clone(), open_reflection));
-    let mut builder = tonic::transport::Server::builder();
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(limits.keepalive))
+        .http2_keepalive_timeout(Some(limits.keepalive.min(Duration::from_secs(10))));
     if let Some(tls) = &tls {
         builder = builder.tls_config(tls.grpc())?;
     }
@@ -237,7 +270,7 @@ async fn serve_grpc(listener: TcpListener, app: Arc<App>, tls: Option<crate::tls
         .add_service(reflection)
         .add_service(reflection_alpha)
         .add_service(policy)
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), stopped(stop))
+        .serve_with_incoming_shutdown(grpc_incoming(listener, limits.gate, limits.idle), stopped(stop))
         .await?;
     Ok(())
 }

@@ -399,11 +399,8 @@ impl Batcher {
     fn pick(&mut self) -> Option<Job> {
         const MAX_SKIP: Duration = Duration::from_secs(5);
         let oldest = self.pending.front()?;
-        let at = if oldest.enqueued.elapsed() >= MAX_SKIP {
-            0
-        } else {
-            self.pending.iter().enumerate().min_by_key(|(i, j)| (j.cost, *i)).map_or(0, |(i, _)| i)
-        };
+        let at =
+            if oldest.enqueued.elapsed() >= MAX_SKIP { 0 } else { self.pending.iter().enumerate().min_by_key(|(i, j)| (j.cost, *i)).map_or(0, |(i, _)| i) };
         self.pending.remove(at)
     }
 }

@@ -17,6 +17,8 @@ pub struct App {
     pub metrics: Arc<Metrics>,
     pub limits: Limits,
     pub auth_token: Option<String>,
+    /// A request body that has not arrived by then is a 408.
+    pub body_read_timeout: Duration,
 }
 
 /// Milliseconds per stage of one request.

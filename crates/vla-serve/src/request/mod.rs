@@ -1,9 +1,8 @@
 //! One request decoder for every front end (REST, gRPC, `/act`): wire-neutral input in,
 //! a validated `Observation` and `PredictOptions` out, each error naming its field.
 
+mod image;
 pub mod overrides;
-
-use std::io::Cursor;
 
 use vla_models::image::RgbImage;
 use vla_models::policies::{Observation, PolicyInfo, PredictOptions};
@@ -11,12 +10,10 @@ use vla_models::policies::{Observation, PolicyInfo, PredictOptions};
 use crate::error::{ServeError, ServeResult};
 use crate::request::overrides::UaorOverrides;
 
+pub use self::image::{configure as configure_images, decode_image, decode_image_bytes, MAX_IMAGE_SIDE};
+
 /// Longest instruction accepted, in bytes (prompts are a sentence).
 pub const MAX_INSTRUCTION_BYTES: usize = 4096;
-/// Largest image side accepted; bounds the decode allocation whatever the header claims.
-pub const MAX_IMAGE_SIDE: u32 = 4096;
-/// Most bytes one image's decoder may allocate (an 8-bit RGBA frame of the largest side).
-pub const MAX_DECODE_BYTES: u64 = MAX_IMAGE_SIDE as u64 * MAX_IMAGE_SIDE as u64 * 4;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ImageFormat {
@@ -119,63 +116,6 @@ fn decode_images(images: &[ImageInput], info: &PolicyInfo) -> ServeResult<Vec<Rg
         return Err(ServeError::invalid("images", msg));
     }
     images.iter().enumerate().map(|(i, im)| decode_image(im, &format!("images[{i}]"))).collect()
-}
-
-pub fn decode_image(im: &ImageInput, field: &str) -> ServeResult<RgbImage> {
-    match im {
-        ImageInput::Encoded { format, data } => decode_encoded(data, *format, field),
-        ImageInput::Raw { data, height, width, channels } => decode_raw(data, *height, *width, *channels, field),
-    }
-}
-
-/// PNG or JPEG bytes of a file (format from the bytes), under the same checks as a request's.
-pub fn decode_image_bytes(data: &[u8], field: &str) -> ServeResult<RgbImage> {
-    decode_encoded(data, None, field)
-}
-
-fn decode_encoded(data: &[u8], format: Option<ImageFormat>, field: &str) -> ServeResult<RgbImage> {
-    let bad = |e: image::ImageError| ServeError::invalid(field, format!("cannot decode image: {e}"));
-    let mut reader = image::ImageReader::new(Cursor::new(data));
-    match format {
-        Some(ImageFormat::Png) => reader.set_format(image::ImageFormat::Png),
-        Some(ImageFormat::Jpeg) => reader.set_format(image::ImageFormat::Jpeg),
-        None => reader = reader.with_guessed_format().map_err(|e| ServeError::invalid(field, format!("cannot read image: {e}")))?,
-    }
-    if reader.format() == Some(image::ImageFormat::Jpeg) && !ends_with_jpeg_eoi(data) {
-        // The JPEG decoder fills a truncated scan with grey instead of failing.
-        return Err(ServeError::invalid(field, "cannot decode image: truncated JPEG (no end-of-image marker)"));
-    }
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_IMAGE_SIDE);
-    limits.max_image_height = Some(MAX_IMAGE_SIDE);
-    limits.max_alloc = Some(MAX_DECODE_BYTES);
-    reader.limits(limits);
-    let rgb = reader.decode().map_err(bad)?.to_rgb8();
-    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    RgbImage::new(w, h, rgb.into_raw()).map_err(|e| ServeError::invalid(field, e.to_string()))
-}
-
-/// A complete JPEG ends with the EOI marker `FF D9`, possibly followed by a little padding.
-/// Entropy-coded data stuffs every `FF` byte, so the marker cannot occur inside a scan.
-fn ends_with_jpeg_eoi(data: &[u8]) -> bool {
-    let tail = &data[data.len().saturating_sub(64)..];
-    tail.windows(2).any(|w| w == [0xFF, 0xD9])
-}
-
-fn decode_raw(data: &[u8], height: usize, width: usize, channels: usize, field: &str) -> ServeResult<RgbImage> {
-    let side = MAX_IMAGE_SIDE as usize;
-    if height == 0 || width == 0 || height > side || width > side {
-        return Err(ServeError::invalid(format!("{field}.height"), format!("{height}x{width} must be 1..={side} on each side")));
-    }
-    if channels != 3 && channels != 1 {
-        return Err(ServeError::invalid(format!("{field}.channels"), format!("must be 3 (RGB) or 1 (gray), got {channels}")));
-    }
-    let want = height * width * channels;
-    if data.len() != want {
-        return Err(ServeError::invalid(format!("{field}.raw"), format!("{} bytes is not {height}x{width}x{channels} = {want}", data.len())));
-    }
-    let rgb = if channels == 3 { data.to_vec() } else { data.iter().flat_map(|&g| [g, g, g]).collect() };
-    RgbImage::new(width, height, rgb).map_err(|e| ServeError::invalid(field, e.to_string()))
 }
 
 fn check_proprio(p: Vec<f32>, info: &PolicyInfo) -> ServeResult<Option<Vec<f32>>> {
