@@ -324,23 +324,26 @@ async fn predict_server_at_the_rest_port_names_the_grpc_address() {
     .await
 }
 
+/// `clients/python/vla_client.py ARGS` against a demo server: (exit ok, stdout JSON, stderr),
+/// or `None` (a recorded skip) without grpcio.
+async fn python_client(check: &str, args: &[&str]) -> Option<(bool, Value, String)> {
+    if !have("python3", &["-c", "import grpc, grpc_tools"]) {
+        vla_testkit::skip(check, "python3 grpcio/grpcio-tools not installed (pip install grpcio grpcio-tools)", vla_testkit::Missing::Installable);
+        return None;
+    }
+    let s = Server::demo().ready().await;
+    let script = repo_root().join("clients/python/vla_client.py");
+    let server = s.grpc.trim_start_matches("http://").to_string();
+    let out = tokio::process::Command::new("python3").arg(script).args(["--server", &server]).args(args).output().await.unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    Some((out.status.success(), serde_json::from_slice(&out.stdout).unwrap_or(Value::Null), stderr))
+}
+
 #[tokio::test]
 async fn the_python_grpcio_client_runs_a_control_loop() {
-    if !have("python3", &["-c", "import grpc, grpc_tools"]) {
-        vla_testkit::skip(
-            "Python client control loop",
-            "python3 grpcio/grpcio-tools not installed (pip install grpcio grpcio-tools)",
-            vla_testkit::Missing::Installable,
-        );
-        return;
-    }
     bounded(async {
-        let s = Server::demo().ready().await;
-        let script = repo_root().join("clients/python/vla_client.py");
-        let server = s.grpc.trim_start_matches("http://").to_string();
-        let out = tokio::process::Command::new("python3").arg(script).args(["--server", &server, "--steps", "5"]).output().await.unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let Some((ok, v, stderr)) = python_client("Python client control loop", &["--steps", "5"]).await else { return };
+        assert!(ok, "{stderr}");
         assert_eq!(v["steps"], 5);
         assert_eq!(v["in_order"], true);
         assert_eq!(v["shapes"], json!([[8, 7]]));
@@ -397,22 +400,9 @@ async fn a_bad_frame_in_a_session_is_answered_in_the_stream_and_the_session_goes
 
 #[tokio::test]
 async fn the_python_client_reports_a_bad_frame_and_carries_on() {
-    if !have("python3", &["-c", "import grpc, grpc_tools"]) {
-        vla_testkit::skip(
-            "Python client bad frame",
-            "python3 grpcio/grpcio-tools not installed (pip install grpcio grpcio-tools)",
-            vla_testkit::Missing::Installable,
-        );
-        return;
-    }
     bounded(async {
-        let s = Server::demo().ready().await;
-        let script = repo_root().join("clients/python/vla_client.py");
-        let server = s.grpc.trim_start_matches("http://").to_string();
-        let out = tokio::process::Command::new("python3").arg(script).args(["--server", &server, "--steps", "4", "--bad-frame", "1"]).output().await.unwrap();
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(out.status.success(), "{stderr}");
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let Some((ok, v, stderr)) = python_client("Python client bad frame", &["--steps", "4", "--bad-frame", "1"]).await else { return };
+        assert!(ok, "{stderr}");
         assert_eq!((v["steps"].as_u64(), v["in_order"].as_bool()), (Some(4), Some(true)), "{v}");
         assert_eq!(v["errors"].as_array().map(|e| e.len()), Some(1), "{v}");
         let e = &v["errors"][0];
