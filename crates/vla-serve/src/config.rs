@@ -107,8 +107,8 @@ impl Default for Limits {
             max_batch: 8,
             batch_wait_ms: 2,
             default_deadline_ms: 30_000,
-            max_image_pixels: std::num::NonZeroU64::MIN.saturating_add(1280 * 1024 - 1),
-            max_concurrent_decodes: std::num::NonZeroUsize::MIN.saturating_add(3),
+            max_image_pixels: crate::request::DEFAULT_MAX_IMAGE_PIXELS,
+            max_concurrent_decodes: crate::request::DEFAULT_MAX_CONCURRENT_DECODES,
         }
     }
 }

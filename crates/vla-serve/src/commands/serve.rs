@@ -83,7 +83,7 @@ async fn serve(cfg: Config) -> anyhow::Result<()> {
     let app = Arc::new(App { engine: engine.clone(), metrics, limits: cfg.limits.clone(), auth_token: cfg.auth_token()?, body_read_timeout });
     let gate = Gate::new(&cfg.server);
     tokio::spawn(gate.clone().trim_after_floods());
-    crate::request::configure_images(&cfg.limits);
+    crate::request::configure_images(cfg.limits.max_image_pixels, cfg.limits.max_concurrent_decodes);
     let openpi = match cfg.server.openpi_addr {
         Some(addr) => Some(TcpListener::bind(addr).await.with_context(|| format!("binding the openpi endpoint on {addr}"))?),
         None => None,

@@ -13,7 +13,6 @@ use ::image::{DynamicImage, ImageDecoder, ImageError, ImageReader};
 use vla_models::image::RgbImage;
 
 use super::{ImageFormat, ImageInput};
-use crate::config::Limits;
 use crate::error::{ServeError, ServeResult};
 
 /// Largest image side accepted, whatever the pixel limit.
@@ -22,21 +21,26 @@ pub const MAX_IMAGE_SIDE: u32 = 4096;
 static MAX_PIXELS: AtomicU64 = AtomicU64::new(0);
 static MAX_DECODES: AtomicUsize = AtomicUsize::new(0);
 
+/// `[limits] max_image_pixels` when the config sets none.
+pub const DEFAULT_MAX_IMAGE_PIXELS: NonZeroU64 = NonZeroU64::MIN.saturating_add(1280 * 1024 - 1);
+/// `[limits] max_concurrent_decodes` when the config sets none.
+pub const DEFAULT_MAX_CONCURRENT_DECODES: NonZeroUsize = NonZeroUsize::MIN.saturating_add(3);
+
 /// Applies `[limits]` `max_image_pixels` and `max_concurrent_decodes` to every later decode
 /// in this process (until called, the defaults hold).
-pub fn configure(limits: &Limits) {
-    MAX_PIXELS.store(limits.max_image_pixels.get(), Ordering::Relaxed);
-    MAX_DECODES.store(limits.max_concurrent_decodes.get(), Ordering::Relaxed);
+pub fn configure(max_image_pixels: NonZeroU64, max_concurrent_decodes: NonZeroUsize) {
+    MAX_PIXELS.store(max_image_pixels.get(), Ordering::Relaxed);
+    MAX_DECODES.store(max_concurrent_decodes.get(), Ordering::Relaxed);
     GATE.freed.notify_all();
 }
 
 /// 0 = not configured: the default.
 fn max_pixels() -> u64 {
-    NonZeroU64::new(MAX_PIXELS.load(Ordering::Relaxed)).unwrap_or(Limits::default().max_image_pixels).get()
+    NonZeroU64::new(MAX_PIXELS.load(Ordering::Relaxed)).unwrap_or(DEFAULT_MAX_IMAGE_PIXELS).get()
 }
 
 fn max_decodes() -> usize {
-    NonZeroUsize::new(MAX_DECODES.load(Ordering::Relaxed)).unwrap_or(Limits::default().max_concurrent_decodes).get()
+    NonZeroUsize::new(MAX_DECODES.load(Ordering::Relaxed)).unwrap_or(DEFAULT_MAX_CONCURRENT_DECODES).get()
 }
 
 /// A counting semaphore for the blocking threads that decode.
@@ -157,7 +161,7 @@ mod tests {
 
     #[test]
     fn the_gate_admits_at_most_the_configured_decodes() {
-        configure(&Limits { max_concurrent_decodes: NonZeroUsize::MIN.saturating_add(1), ..Limits::default() });
+        configure(DEFAULT_MAX_IMAGE_PIXELS, NonZeroUsize::MIN.saturating_add(1));
         let (now, peak) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
         let threads: Vec<_> = (0..8)
             .map(|_| {
@@ -173,7 +177,7 @@ mod tests {
         for t in threads {
             assert!(t.join().is_ok());
         }
-        configure(&Limits::default());
+        configure(DEFAULT_MAX_IMAGE_PIXELS, DEFAULT_MAX_CONCURRENT_DECODES);
         assert_eq!(peak.load(Ordering::SeqCst), 2);
     }
 

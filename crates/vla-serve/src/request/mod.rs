@@ -10,7 +10,9 @@ use vla_models::policies::{Observation, PolicyInfo, PredictOptions};
 use crate::error::{ServeError, ServeResult};
 use crate::request::overrides::UaorOverrides;
 
-pub use self::image::{configure as configure_images, decode_image, decode_image_bytes, MAX_IMAGE_SIDE};
+pub use self::image::{
+    configure as configure_images, decode_image, decode_image_bytes, DEFAULT_MAX_CONCURRENT_DECODES, DEFAULT_MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE,
+};
 
 /// Longest instruction accepted, in bytes (prompts are a sentence).
 pub const MAX_INSTRUCTION_BYTES: usize = 4096;
