@@ -51,20 +51,9 @@ fn png_lying_about_its_size(w: u32, h: u32) -> Vec<u8> {
     // IHDR data starts at byte 16: width, height (big endian); then fix the chunk's CRC.
     p[16..20].copy_from_slice(&w.to_be_bytes());
     p[20..24].copy_from_slice(&h.to_be_bytes());
-    let crc = crc32(&p[12..29]);
+    let crc = vla_testkit::crc32(&p[12..29]);
     p[29..33].copy_from_slice(&crc.to_be_bytes());
     p
-}
-
-fn crc32(bytes: &[u8]) -> u32 {
-    let mut c = 0xFFFF_FFFFu32;
-    for &b in bytes {
-        c ^= b as u32;
-        for _ in 0..8 {
-            c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
-        }
-    }
-    !c
 }
 
 fn rest_cases() -> Vec<(&'static str, Req, Want)> {
@@ -557,7 +546,7 @@ fn corrupt_pngs(p: &[u8]) -> Vec<(&'static str, Vec<u8>)> {
     let mut flipped = p.to_vec();
     flipped[idat + 8 + len / 2..idat + 8 + len / 2 + 16].iter_mut().for_each(|b| *b ^= 0x55);
     let mut recrc = flipped.clone();
-    let crc = crc32(&recrc[idat + 4..idat + 8 + len]);
+    let crc = vla_testkit::crc32(&recrc[idat + 4..idat + 8 + len]);
     recrc[idat + 8 + len..idat + 12 + len].copy_from_slice(&crc.to_be_bytes());
     vec![
         ("PNG with a corrupt IDAT", flipped),

@@ -190,20 +190,9 @@ mod tests {
             png.extend((data.len() as u32).to_be_bytes());
             let body = [&kind[..], data].concat();
             png.extend(&body);
-            png.extend(crc32(&body).to_be_bytes());
+            png.extend(vla_testkit::crc32(&body).to_be_bytes());
         }
         let e = decode_image_bytes(&png, "images[0]").err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("images[0]") && e.contains("max_image_pixels"), "{e}");
-    }
-
-    fn crc32(bytes: &[u8]) -> u32 {
-        let mut c = 0xFFFF_FFFFu32;
-        for &b in bytes {
-            c ^= b as u32;
-            for _ in 0..8 {
-                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
-            }
-        }
-        !c
     }
 }
