@@ -347,9 +347,18 @@ async fn the_image_serves_rest_and_grpc_from_the_host_as_uid_10001_and_turns_hea
         // gRPC health, then Predict.
         let channel = tonic::transport::Channel::from_shared(s.grpc.clone()).unwrap().connect().await.expect("connect gRPC");
         let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+        // gRPC health follows readiness on a 100 ms poll, so it may trail /readyz briefly.
+        let serving = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
         for service in ["", "vla.v1.PolicyService"] {
-            let h = health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner();
-            assert_eq!(h.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32, "health of {service:?}");
+            let mut status = 0;
+            for _ in 0..50 {
+                status = health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner().status;
+                if status == serving {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            assert_eq!(status, serving, "health of {service:?}");
         }
         let mut g = pb::policy_service_client::PolicyServiceClient::new(channel);
         let chunk = g.predict(pb::PredictRequest { observation: Some(observation(7)) }).await.unwrap().into_inner().chunk.unwrap();
@@ -776,8 +785,11 @@ async fn the_compose_workstation_comes_up_and_its_robot_runs_its_loop() {
         assert!(ready, "the compose server never answered /readyz on 127.0.0.1:{rest}:\n{}", logs(&server));
         assert_eq!(inspect(&server, "{{range $p, $b := .NetworkSettings.Ports}}{{range $b}}{{.HostIp}} {{end}}{{end}}").trim(), "127.0.0.1 127.0.0.1");
 
+        // The robot's 30 steps take 3 s; the budget starts once the server answers, since
+        // `compose up` itself can be slow on a loaded machine.
+        let served = Instant::now();
         while inspect(&robot, "{{.State.Running}}") == "true" {
-            assert!(t0.elapsed() < Duration::from_secs(90), "the compose robot did not finish:\n{}", logs(&robot));
+            assert!(served.elapsed() < Duration::from_secs(90), "the compose robot did not finish:\n{}", logs(&robot));
             tokio::time::sleep(Duration::from_millis(200)).await;
         }
         let events = robot_events(&robot);
