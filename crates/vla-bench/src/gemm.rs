@@ -9,7 +9,9 @@ use std::time::Instant;
 use candle_core::{Device, Module, Tensor};
 use serde_json::json;
 
+use vla_models::nn::bf16::Bf16Weight;
 use vla_models::nn::panels::PanelWeight;
+use vla_models::nn::tier::Tier;
 
 use crate::{median, torch_baseline, BenchArgs};
 
@@ -36,24 +38,30 @@ fn time_n(device: &Device, warmup: usize, iters: usize, f: impl Fn() -> candle_c
     Ok(median(times))
 }
 
-/// The faster of our f32 GEMMs at the probe shape on the bench's device: the Linear (the BLAS
-/// when active) and, on a CPU that runs them, the LM head's panels. That is the usable peak the
-/// policy benches divide their achieved rate by, and the rate UaOR's lens bound assumes.
+/// The faster of our GEMMs at the probe shape on the bench's device: the f32 Linear (the BLAS
+/// when active), on a CPU that runs them the LM head's panels, and for a bf16 bench our bf16
+/// panels on the chosen tier. That is the usable peak the policy benches divide their achieved
+/// rate by, and the rate UaOR's lens bound assumes.
 pub(crate) struct Probe {
     x: Tensor,
     lin: vla_models::nn::Linear,
     panels: Option<PanelWeight>,
+    bf16: Option<Bf16Weight>,
 }
 
 impl Probe {
-    pub(crate) fn new(device: &Device) -> anyhow::Result<Self> {
+    pub(crate) fn new(device: &Device, dtype: candle_core::DType) -> anyhow::Result<Self> {
         let (m, k, n) = SHAPES[0];
         let (x, w) = (Tensor::randn(0f32, 1.0, (m, k), device)?, Tensor::randn(0f32, 1.0, (n, k), device)?);
         let panels = match device.is_cpu() && PanelWeight::supported() {
             true => Some(PanelWeight::pack(&w)?),
             false => None,
         };
-        Ok(Self { x, lin: vla_models::nn::Linear::new(w, None), panels })
+        let bf16 = match device.is_cpu() && dtype == candle_core::DType::BF16 {
+            true => Some(Bf16Weight::pack(&w)?),
+            false => None,
+        };
+        Ok(Self { x, lin: vla_models::nn::Linear::new(w, None), panels, bf16 })
     }
 
     /// GFLOP/s of one call.
@@ -68,13 +76,17 @@ impl Probe {
             Some(p) => gflops(m, k, n, time_n(self.x.device(), warmup, iters, || p.forward(&self.x))?),
             None => 0.0,
         };
-        Ok(linear.max(panels))
+        let bf16 = match &self.bf16 {
+            Some(p) => gflops(m, k, n, time_n(self.x.device(), warmup, iters, || p.forward(&self.x))?),
+            None => 0.0,
+        };
+        Ok(linear.max(panels).max(bf16))
     }
 }
 
 /// The probe's median GFLOP/s over 10 calls (after 2).
 pub(crate) fn probe_gflops(device: &Device) -> anyhow::Result<f64> {
-    Probe::new(device)?.median(2, 10)
+    Probe::new(device, candle_core::DType::F32)?.median(2, 10)
 }
 
 /// Read bandwidth (GB/s) of the device: on a GPU a device-to-device copy of 512 MiB (bytes
@@ -114,9 +126,48 @@ fn gflops(m: usize, k: usize, n: usize, s: f64) -> f64 {
     (2.0 * (m * k * n) as f64 / s / 1e9 * 10.0).round() / 10.0
 }
 
+/// The CPU's model name (`/proc/cpuinfo`), for every bench report.
+pub(crate) fn cpu_model() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let line = info.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1));
+    line.map_or_else(|| std::env::consts::ARCH.to_string(), |m| m.trim().to_string())
+}
+
+/// One line with each available tier's probe (GFLOP/s, all cores): the peaks the rows'
+/// fractions divide by.
+fn peak_row() -> Vec<(Tier, f64)> {
+    let peaks: Vec<(Tier, f64)> = Tier::ALL.into_iter().filter_map(|t| crate::peak::probe(t).map(|g| (t, g))).collect();
+    for t in Tier::ALL.into_iter().filter(|t| !t.available()) {
+        println!("notice: this CPU has no {} tier: not probed, not timed", t.name());
+    }
+    let tiers: serde_json::Map<String, serde_json::Value> = peaks.iter().map(|(t, g)| (t.name().to_string(), json!(g))).collect();
+    println!("{}", json!({"config": "peak", "cpu": cpu_model(), "chosen_tier": Tier::chosen().name(), "probe_gflops": tiers}));
+    peaks
+}
+
+/// Our bf16 kernel on every available tier (weights packed once, f32 rows in): GFLOP/s and
+/// the fraction of that tier's probe.
+fn bf16_tiers(a: &BenchArgs, x: &Tensor, w: &Tensor, peaks: &[(Tier, f64)]) -> anyhow::Result<serde_json::Value> {
+    let (m, k) = x.dims2()?;
+    let n = w.dims2()?.0;
+    let packed = Bf16Weight::pack(w)?;
+    let x = x.to_dtype(candle_core::DType::F32)?;
+    let mut out = serde_json::Map::new();
+    // `VLA_SERVE_TIER` set: that tier alone (the one the models run on).
+    let only = std::env::var("VLA_SERVE_TIER").ok().map(|_| Tier::chosen());
+    let timed = peaks.iter().copied().chain([(Tier::Scalar, 0.0)]).filter(|(t, _)| only.is_none_or(|o| o == *t));
+    for (tier, peak) in timed.filter(|(t, _)| *t != Tier::Scalar || m * n * k < 1 << 28) {
+        let g = gflops(m, k, n, time(a, &Device::Cpu, || packed.forward_on(tier, &x, None))?);
+        let fraction = if peak > 0.0 { Some((g / peak * 1000.0).round() / 1000.0) } else { None };
+        out.insert(tier.name().to_string(), json!({"gflops": g, "of_peak": fraction}));
+    }
+    Ok(out.into())
+}
+
 pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_gemm_torch.py", std::path::Path::new("-"), a, &[])? } else { Vec::new() };
     let (dtype, device) = (a.dtype.dtype(), a.device()?);
+    let peaks = if device.is_cpu() { peak_row() } else { Vec::new() };
     let blas =
         vla_models::nn::blas::get().filter(|b| device.is_cpu() && (dtype == candle_core::DType::F32 || (dtype == candle_core::DType::BF16 && b.has_bf16())));
     for (m, k, n) in SHAPES {
@@ -147,6 +198,10 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
             }
             false => (None, None),
         };
+        let ours_bf16 = match device.is_cpu() && dtype == candle_core::DType::BF16 {
+            true => Some(bf16_tiers(a, &x, &w, &peaks)?),
+            false => None,
+        };
         let name = format!("{m}x{k}x{n}");
         let t = torch.iter().find(|r| r["config"] == name.as_str());
         println!(
@@ -158,6 +213,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
                 "blas_packed_s": packed_s, "blas_packed_gflops": packed_s.map(|s| gflops(m, k, n, s)),
                 "panels_s": panels_s, "panels_gflops": panels_s.map(|s| gflops(m, k, n, s)),
                 "panels_pack_s": pack_s, "panels_pack_gbs": pack_s.map(|s| ((n * k * 4) as f64 / s / 1e8).round() / 10.0),
+                "bf16_tiers": ours_bf16,
                 "torch_s": t.and_then(|r| r["median_s"].as_f64()), "torch_gflops": t.and_then(|r| r["gflops"].as_f64()),
             })
         );

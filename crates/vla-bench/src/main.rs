@@ -10,6 +10,7 @@ mod gemm;
 mod llava;
 mod load;
 mod oft;
+mod peak;
 mod pi0;
 
 use std::path::{Path, PathBuf};
@@ -305,7 +306,8 @@ pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: u
     let row = torch.iter().find(|r| r["config"] == name);
     let pt = row.and_then(|r| r["median_s"].as_f64());
     let mut rec = json!({
-        "config": name, "dtype": a.dtype_name(), "threads": a.threads, "iters": a.iters, "cpu_f32_kernel": vla_models::nn::f32_kernel(),
+        "config": name, "dtype": a.dtype_name(), "threads": a.threads, "iters": a.iters, "cpu": crate::gemm::cpu_model(),
+        "cpu_f32_kernel": vla_models::nn::f32_kernel(), "cpu_bf16_kernel": vla_models::nn::bf16_kernel(),
         "injected_layers": injected, "median_s": round(med, 1e4), "overhead_vs_off": round(med / base - 1.0, 1e4),
         "torch_median_s": pt, "ratio_to_torch": pt.map(|p| round(med / p, 1e3)),
     });

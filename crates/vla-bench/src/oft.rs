@@ -26,17 +26,17 @@ fn injected(pred: &vla_models::policies::Prediction) -> usize {
 }
 
 /// The lens' weight bytes for `flops` of UaOR work: each lens call is 2·rows·V·d FLOPs over
-/// V·d f32 weights. The reinjection's FLOPs (counted too) inflate this by their share; on a
-/// CPU the FLOP term binds anyway.
-fn lens_bytes(flops: u64) -> f64 {
+/// V·d weights of `elem` bytes (the served dtype's). The reinjection's FLOPs (counted too)
+/// inflate this by their share; on a CPU the FLOP term binds anyway.
+fn lens_bytes(flops: u64, elem: f64) -> f64 {
     const ACTION_ROWS: f64 = 56.0;
-    flops as f64 / (2.0 * ACTION_ROWS) * 4.0
+    flops as f64 / (2.0 * ACTION_ROWS) * elem
 }
 
 /// Seconds UaOR's `flops` take at least: at `probe` GFLOP/s, or its lens bytes at `bandwidth`
 /// GB/s, whichever is slower.
-fn lens_bound(flops: u64, probe: f64, bandwidth: f64) -> f64 {
-    (flops as f64 / (probe * 1e9)).max(lens_bytes(flops) / (bandwidth * 1e9))
+fn lens_bound(flops: u64, probe: f64, bandwidth: f64, elem: f64) -> f64 {
+    (flops as f64 / (probe * 1e9)).max(lens_bytes(flops, elem) / (bandwidth * 1e9))
 }
 
 /// The `entropy` line's overhead (the median of per-round differences to `off`) against its
@@ -48,12 +48,11 @@ fn with_lens_bound(
     mut extra: serde_json::Value,
     overhead_s: f64,
     extra_flops: u64,
-    probe: f64,
-    bandwidth: f64,
+    (probe, bandwidth, elem): (f64, f64, f64),
     torch: &[serde_json::Value],
 ) -> serde_json::Value {
-    let bytes = lens_bytes(extra_flops);
-    let bound = lens_bound(extra_flops, probe, bandwidth);
+    let bytes = lens_bytes(extra_flops, elem);
+    let bound = lens_bound(extra_flops, probe, bandwidth, elem);
     let t = |c: &str| torch.iter().find(|r| r["config"] == c).and_then(|r| r["median_s"].as_f64());
     let full = t("entropy_full_lens").zip(t("off")).map(|(f, o)| f - o);
     let r = |v: f64| (v * 1e4).round() / 1e4;
@@ -101,7 +100,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         m.insert("peak_during_load_mb".into(), json!(peak_loading.round()));
     }
     // After the cold start, so its buffers do not raise the peak RSS above.
-    let probe = crate::gemm::Probe::new(&a.device()?)?;
+    let probe = crate::gemm::Probe::new(&a.device()?, a.dtype.dtype())?;
+    let elem = a.dtype.dtype().size_in_bytes() as f64;
     let bandwidth = crate::gemm::bandwidth_gbs(&a.device()?)?;
     let layers = policy.info().num_layers;
     // Interleaved rounds (probe, off, entropy, all, probe, ...), so that a drift of this VM's
@@ -149,7 +149,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     // UaOR's time in the forward over its bound at the same round's probe, then the median.
     let in_forward_paired = index("entropy").map(|c| {
         let extra = flops[c].saturating_sub(flops[0]);
-        let r: Vec<f64> = in_forward[c].iter().zip(&rates).map(|(u, &rate)| u / lens_bound(extra, rate, bandwidth)).collect();
+        let r: Vec<f64> = in_forward[c].iter().zip(&rates).map(|(u, &rate)| u / lens_bound(extra, rate, bandwidth, elem)).collect();
         (median(r) * 1e4).round() / 1e4
     });
     let rows: Vec<_> =
@@ -164,7 +164,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     for ((name, med, inj, flops, uaor_s), paired_ratio) in rows.into_iter().zip(paired_ratios) {
         let mut extra = with_flops(json!({"layers": layers, "ratio_to_torch_paired": paired_ratio}), flops, med, probe);
         if name == "entropy" {
-            extra = with_lens_bound(extra, paired.unwrap_or(med - base_s), flops.saturating_sub(base_flops), probe, bandwidth, &torch);
+            extra = with_lens_bound(extra, paired.unwrap_or(med - base_s), flops.saturating_sub(base_flops), (probe, bandwidth, elem), &torch);
             if let Some(o) = extra.as_object_mut() {
                 let r = |v: f64| (v * 1e4).round() / 1e4;
                 o.insert("overhead_of_medians_s".into(), json!(r(med - base_s)));

@@ -120,7 +120,7 @@ impl Attention {
         let q = self.split_heads(&self.q_proj.forward(x)?, self.heads)?;
         let q = candle_nn::rotary_emb::rope(&q, &rope.0, &rope.1)?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let out = crate::nn::attention(&q, &kv.0, &kv.1, scale, mask, true)?;
+        let out = crate::nn::attention_in(&q, &kv.0, &kv.1, scale, mask, true, self.q_proj.dtype())?;
         let out = out.transpose(1, 2)?.reshape((b, s, self.heads * self.head_dim))?;
         Ok(self.o_proj.forward(&out)?)
     }

@@ -12,8 +12,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 use std::sync::Arc;
 
-use crate::checkpoint::get_checked;
-use crate::nn::{Embedding, Head};
+use crate::nn::{get_matrix, Embedding, Head};
 use ::uaor::Site;
 
 pub use self::uaor::{Uaor, UaorSample};
@@ -120,7 +119,7 @@ impl Decoder {
         // A separate head first: packing it needs the plain copy beside the packed one for a
         // moment, which then stays below the peak of the loaded model.
         let separate = match &lm_head {
-            LmHead::Separate(h) => Some(Arc::new(Head::new(get_checked(h, &[v, d], "weight")?)?)),
+            LmHead::Separate(h) => Some(Arc::new(Head::new(get_matrix(h, &[v, d], "weight")?)?)),
             _ => None,
         };
         let head_source = match &lm_head {
@@ -130,8 +129,10 @@ impl Decoder {
         };
         let embed_tokens = match needs_embed {
             true => {
-                let weight = get_checked(&vb.pp("embed_tokens"), &[v, d], "weight")?;
-                Some(if tied { Embedding::tied(weight)? } else { Embedding::new(weight)? })
+                let weight = get_matrix(&vb.pp("embed_tokens"), &[v, d], "weight")?;
+                // A matrix in another dtype than the activations' is looked up in panels too.
+                let panels = tied || weight.dtype() != vb.dtype();
+                Some(if panels { Embedding::tied_as(weight, vb.dtype())? } else { Embedding::new(weight)? })
             }
             false => None,
         };

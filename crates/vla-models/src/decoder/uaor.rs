@@ -94,7 +94,7 @@ impl Decoder {
     /// The lens' logits (f32 when the copy is in use).
     fn lens_logits(&self, normed: &Tensor) -> Result<Tensor> {
         match &self.lens_head {
-            Some(h) => Ok(h.forward(&normed.to_dtype(h.dtype())?)?.to_dtype(DType::F32)?),
+            Some(h) => Ok(h.forward(&normed.to_dtype(h.input_dtype(normed.dtype()))?)?.to_dtype(DType::F32)?),
             None => self.logits(normed),
         }
     }

@@ -204,6 +204,10 @@ pub struct Dit {
 impl Dit {
     /// Loads from `vb` at `action_model.net` (converted to f32 whatever the stored dtype).
     pub fn new(cfg: &DitConfig, vb: VarBuilder) -> Result<Self> {
+        crate::nn::with_matrices_in(None, || Self::new_f32(cfg, vb))
+    }
+
+    fn new_f32(cfg: &DitConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         let vb = vb.set_dtype(DType::F32);
         let (d, c) = (cfg.hidden_size, cfg.in_channels);

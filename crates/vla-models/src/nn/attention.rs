@@ -8,6 +8,7 @@
 use candle_core::{DType, Tensor};
 use rayon::prelude::*;
 
+use super::bf16::Bf16Weight;
 use super::blas::{self, Blas};
 use super::panels::PanelWeight;
 use super::with_cpu_f32;
@@ -21,6 +22,14 @@ use crate::Result;
 /// dtype (HF's eager attention); otherwise everything stays in the inputs' dtype.
 /// Returns `[B, H, S, hd]`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>, f32_softmax: bool) -> Result<Tensor> {
+    attention_in(q, k, v, scale, mask, f32_softmax, q.dtype())
+}
+
+/// [`attention`] with its two products in `products`: `BF16` rounds f32 queries, keys,
+/// values and probabilities to bf16 as the CPU's bf16 kernels consume them (sums in f32, the
+/// softmax in f32), for a model whose matrices are bf16 (pass a projection's dtype).
+pub fn attention_in(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>, f32_softmax: bool, products: DType) -> Result<Tensor> {
+    let bf16 = products == DType::BF16 && super::tier::Tier::chosen().is_bf16_native();
     if let (Ok((b, h, s, hd)), Ok(t)) = (q.dims4(), k.dim(2)) {
         crate::probe::count_matmul(2 * b * h * s, t, hd);
         // Neither path takes empty rows (candle's softmax panics on them): no queries or
@@ -34,14 +43,14 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&T
     }
     let core = Core::get();
     if fused_applies(q, k, v, mask) {
-        return fused(core, q, k, v, scale, mask);
+        return fused(core, q, k, v, scale, mask, bf16);
     }
     // bf16 with an f32 softmax: the same fused f32 core, between casts. Scores are not
     // rounded to bf16 before the softmax as eager torch does, so this is closer to exact.
     if f32_softmax && q.dtype() == DType::BF16 && q.device().is_cpu() {
         let (q, k, v) = (q.to_dtype(DType::F32)?, k.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?);
         if fused_applies(&q, &k, &v, mask) {
-            return Ok(fused(core, &q, &k, &v, scale, mask)?.to_dtype(DType::BF16)?);
+            return Ok(fused(core, &q, &k, &v, scale, mask, bf16)?.to_dtype(DType::BF16)?);
         }
     }
     attention_ops(q, k, v, scale, mask, f32_softmax)
@@ -141,11 +150,11 @@ fn fused_applies(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> b
     all_f32 && shapes && mask.is_none_or(|m| m.rank() == 4)
 }
 
-fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
+fn fused(core: Core, q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>, bf16: bool) -> Result<Tensor> {
     let ((nb, h, s, hd), (_, hk, t, _)) = (q.dims4()?, k.dims4()?);
     let run = |mask: Option<(&[f32], usize, usize)>| -> Result<Vec<f32>> {
         let mut out = vec![0f32; nb * h * s * hd];
-        let heads = Heads { h, hk, s, t, hd, scale: scale as f32, mask };
+        let heads = Heads { h, hk, s, t, hd, scale: scale as f32, mask, bf16 };
         with_cpu_f32(q, |q| {
             with_cpu_f32(k, |k| {
                 with_cpu_f32(v, |v| match core {
@@ -193,6 +202,39 @@ struct Heads<'m> {
     scale: f32,
     /// `[mb, mh, S, T]` additive mask values, broadcast over batch and head where 1.
     mask: Option<(&'m [f32], usize, usize)>,
+    /// The products on bf16 panels ([`HeadPanels::Bf16`]).
+    bf16: bool,
+}
+
+/// A head's keys and values packed once for all its query blocks.
+enum HeadPanels {
+    F32(PanelWeight, PanelWeight),
+    Bf16(Bf16Weight, Bf16Weight),
+}
+
+impl HeadPanels {
+    fn new(k: &[f32], v: &[f32], t: usize, hd: usize, bf16: bool) -> Self {
+        match bf16 {
+            true => Self::Bf16(Bf16Weight::from_f32_rows(k, t, hd), Bf16Weight::from_f32_columns(v, t, hd)),
+            false => Self::F32(PanelWeight::from_rows(k, t, hd), PanelWeight::from_columns(v, t, hd)),
+        }
+    }
+
+    /// `scores [rows, t] = q · kᵀ`.
+    fn scores(&self, q: &[f32], rows: usize, scores: &mut [f32]) -> candle_core::Result<()> {
+        match self {
+            Self::F32(keys, _) => keys.forward_serial(q, rows, scores),
+            Self::Bf16(keys, _) => keys.forward_serial(q, rows, scores),
+        }
+    }
+
+    /// `out [rows, hd] = probs · v`.
+    fn values(&self, probs: &[f32], rows: usize, out: &mut [f32]) -> candle_core::Result<()> {
+        match self {
+            Self::F32(_, values) => values.forward_serial(probs, rows, out),
+            Self::Bf16(_, values) => values.forward_serial(probs, rows, out),
+        }
+    }
 }
 
 /// One head's queries, keys, values and mask block.
@@ -218,17 +260,17 @@ impl Heads<'_> {
     fn in_query_blocks(&self, q: &[f32], k: &[f32], v: &[f32], out: &mut [f32]) -> candle_core::Result<()> {
         let (t, hd) = (self.t, self.hd);
         let core = Core::Gemm { serial: true };
-        let panels = self.s >= PANEL_QUERIES && PanelWeight::supported();
+        let panels = self.s >= PANEL_QUERIES && (self.bf16 || PanelWeight::supported());
         out.par_chunks_mut(self.s * hd).enumerate().try_for_each(|(bh, out)| {
             let (qh, kh, vh, mask) = self.head(bh, q, k, v);
             // The head's keys and values packed once for all its query blocks.
-            let packed = panels.then(|| (PanelWeight::from_rows(kh, t, hd), PanelWeight::from_columns(vh, t, hd)));
+            let packed = panels.then(|| HeadPanels::new(kh, vh, t, hd, self.bf16));
             out.par_chunks_mut(Q_BLOCK * hd).enumerate().try_for_each_init(Vec::new, |scores: &mut Vec<f32>, (blk, out)| {
                 let rows = out.len() / hd;
                 let qb = &qh[blk * Q_BLOCK * hd..][..rows * hd];
                 scores.resize(rows * t, 0.0);
                 let scale = match &packed {
-                    Some((keys, _)) => keys.forward_serial(qb, rows, scores).map(|_| self.scale)?,
+                    Some(p) => p.scores(qb, rows, scores).map(|_| self.scale)?,
                     None => core.sgemm(false, true, rows, t, hd, self.scale, qb, kh, scores).map(|_| 1.0)?,
                 };
                 let mask = mask.map(|m| &m[blk * Q_BLOCK * t..][..rows * t]);
@@ -236,7 +278,7 @@ impl Heads<'_> {
                     softmax_row(row, scale, mask.map(|m| &m[i * t..][..t]));
                 }
                 match &packed {
-                    Some((_, values)) => values.forward_serial(scores, rows, out),
+                    Some(p) => p.values(scores, rows, out),
                     None => core.sgemm(false, false, rows, hd, t, 1.0, scores, vh, out),
                 }
             })
@@ -291,6 +333,28 @@ mod tests {
         Ok(())
     }
 
+    /// bf16 products (where the CPU has them) match the f32 attention to bf16 rounding of
+    /// the operands: well under 1e-2 of unit-scale outputs over 200 keys.
+    #[test]
+    fn bf16_products_match_the_f32_attention() -> Result<()> {
+        if !crate::nn::tier::Tier::chosen().is_bf16_native() {
+            vla_testkit::skip("bf16 attention products", "this CPU has no bf16 tier (AMX, AVX512-BF16)", vla_testkit::Missing::Environment);
+            return Ok(());
+        }
+        let dev = Device::Cpu;
+        let (q, k, v) = (
+            Tensor::randn(0f32, 1.0, (1, 4, 70, 32), &dev)?,
+            Tensor::randn(0f32, 1.0, (1, 2, 200, 32), &dev)?,
+            Tensor::randn(0f32, 1.0, (1, 2, 200, 32), &dev)?,
+        );
+        let f32 = attention(&q, &k, &v, 0.2, None, true)?;
+        let bf16 = attention_in(&q, &k, &v, 0.2, None, true, DType::BF16)?;
+        assert_eq!(bf16.dims(), f32.dims());
+        let d = (bf16 - &f32)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(d > 0.0 && d < 1e-2, "{d}");
+        Ok(())
+    }
+
     /// No queries give an empty answer, queries over no keys an error: never a panic.
     #[test]
     fn empty_sequences_do_not_panic() -> Result<()> {
@@ -338,7 +402,7 @@ mod tests {
             let m: Vec<f32> = (0..mb * mh * ms * t).map(|i| if i % t != 0 && (i * 7919) % 5 == 0 { f32::NEG_INFINITY } else { 0.0 }).collect();
             let mask = Tensor::from_vec(m, (mb, mh, ms, t), &dev)?;
             let plain = attention_ops(&q, &k, &v, 0.3, Some(&mask), false)?;
-            let got = fused(core, &q, &k, &v, 0.3, Some(&mask))?;
+            let got = fused(core, &q, &k, &v, 0.3, Some(&mask), false)?;
             let err = (got - plain)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
             assert!(err < 1e-5, "S {s}, T {t}, mask {mask_dims:?}: max abs error {err}");
         }

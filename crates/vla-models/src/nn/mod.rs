@@ -2,13 +2,15 @@
 //! (candle's own say only `cannot find tensor <name>`).
 
 pub mod attention;
+pub mod bf16;
 pub mod blas;
 pub mod fused;
 pub mod kernels;
 pub mod panels;
 pub mod simd;
+pub mod tier;
 
-pub use attention::{attention, attention_ops, repeat_kv};
+pub use attention::{attention, attention_in, attention_ops, repeat_kv};
 
 use crate::probe::count_matmul;
 use candle_core::{DType, Module, Tensor};
@@ -28,9 +30,52 @@ pub(crate) fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle
     }
 }
 
+thread_local! {
+    /// The dtype checkpoint matrices are fetched in while a model is built (see
+    /// [`with_matrices_in`]); `None`: the builder's own.
+    static MATRICES: std::cell::Cell<Option<DType>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `f`, a model's construction, with its checkpoint matrices (Linear weights, LM heads,
+/// token embeddings) fetched in `dtype` whatever the builders' dtype: bf16 weights beside f32
+/// activations. `None` inside restores the builders' own (a part upstream keeps in f32).
+pub fn with_matrices_in<R>(dtype: Option<DType>, f: impl FnOnce() -> R) -> R {
+    let before = MATRICES.replace(dtype);
+    let out = f();
+    MATRICES.set(before);
+    out
+}
+
+/// The dtype `vb`'s matrices are fetched in: [`with_matrices_in`]'s, else its own.
+pub(crate) fn matrix_dtype(vb: &VarBuilder) -> DType {
+    MATRICES.get().unwrap_or(vb.dtype())
+}
+
+/// A checkpoint matrix (`[out, in]`) in [`matrix_dtype`], checked like [`get_checked`].
+pub(crate) fn get_matrix(vb: &VarBuilder, shape: impl Into<candle_core::Shape>, name: &str) -> Result<Tensor> {
+    get_checked(&vb.clone().set_dtype(matrix_dtype(vb)), shape, name)
+}
+
+/// Whether a bf16 model on the CPU runs with f32 activations and its matrices in bf16 panels
+/// (the bf16 kernels on: panels not off, a CPU with bf16 products).
+pub fn bf16_weights_f32_activations() -> bool {
+    bf16_panels_enabled(false)
+}
+
+/// Runs `load` in the dtype a model's activations run in: a bf16 model on the CPU is served
+/// with its matrices in bf16 panels and f32 activations between them (norms, softmax, the
+/// lens' entropy and the UaOR blend stay f32) where the bf16 kernels are on; elsewhere (a GPU,
+/// panels off) it runs in bf16 throughout.
+pub fn served_as<R>(dtype: DType, device: &candle_core::Device, load: impl FnOnce(DType) -> R) -> R {
+    match dtype == DType::BF16 && device.is_cpu() && bf16_weights_f32_activations() {
+        true => with_matrices_in(Some(DType::BF16), || load(DType::F32)),
+        false => load(dtype),
+    }
+}
+
 /// `Linear` from `weight` `[out, in]` and, when `bias`, `bias` `[out]`.
 pub fn linear_b(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
-    let w = get_checked(&vb, (out, inp), "weight")?;
+    let w = get_matrix(&vb, (out, inp), "weight")?;
     let b = if bias { Some(get_checked(&vb, out, "bias")?) } else { None };
     Ok(Linear::packed(w, b)?)
 }
@@ -57,6 +102,11 @@ enum Inner {
     /// Packed at load in place of the plain copy (`Arc`: a clone shares it).
     Panels {
         w: std::sync::Arc<panels::PanelWeight>,
+        bias: Option<Tensor>,
+    },
+    /// A bf16 weight in bf16 panels ([`bf16`]), run on the CPU's best tier.
+    Bf16 {
+        w: std::sync::Arc<bf16::Bf16Weight>,
         bias: Option<Tensor>,
     },
 }
@@ -99,6 +149,29 @@ fn takes_panels(weight: &Tensor, head: bool) -> bool {
     weight.device().is_cpu() && weight.dtype() == DType::F32 && panels_apply(head)
 }
 
+/// Whether `weight` goes into bf16 panels: a CPU bf16 weight, panels enabled for its kind.
+/// No system BLAS is asked: our kernels on the CPU's best tier beat MKL's bf16 GEMM at the
+/// policies' shapes (`bench gemm`, BENCHMARKS.md).
+fn takes_bf16_panels(weight: &Tensor, head: bool) -> bool {
+    weight.device().is_cpu() && weight.dtype() == DType::BF16 && bf16_panels_enabled(head)
+}
+
+/// Whether bf16 weights of this kind go into bf16 panels: panels on, on every CPU. Without
+/// bf16 products in hardware the widening AVX2 / AVX-512F kernels serve: the OFT bench forward
+/// on AVX2 took 3.11 / 3.63 s (UaOR off / entropy) against candle's all-bf16 2.80 / 3.79, and
+/// candle's path moved an entropy 0.016 from PyTorch's bf16 one, enough to flip a decision.
+fn bf16_panels_enabled(head: bool) -> bool {
+    panels_enabled(head)
+}
+
+/// The CPU bf16 GEMM that checkpoint Linears and the LM head run on, for benchmark reports.
+pub fn bf16_kernel() -> &'static str {
+    match bf16_panels_enabled(false) {
+        true => tier::Tier::chosen().name(),
+        false => "candle",
+    }
+}
+
 impl Linear {
     /// Plain: for a product built per call (packing would cost more than it saves).
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
@@ -111,6 +184,9 @@ impl Linear {
     }
 
     fn packed_as(weight: Tensor, bias: Option<Tensor>, head: bool) -> candle_core::Result<Self> {
+        if takes_bf16_panels(&weight, head) {
+            return Ok(Self { inner: Inner::Bf16 { w: std::sync::Arc::new(bf16::Bf16Weight::pack(&weight)?), bias } });
+        }
         match takes_panels(&weight, head) {
             true => Ok(Self { inner: Inner::Panels { w: std::sync::Arc::new(panels::PanelWeight::pack(&weight)?), bias } }),
             false => Ok(Self::new(weight, bias)),
@@ -122,6 +198,7 @@ impl Linear {
         match &self.inner {
             Inner::Plain(l) => l.weight().dims2().unwrap_or((0, 0)),
             Inner::Panels { w, .. } => w.dims(),
+            Inner::Bf16 { w, .. } => w.dims(),
         }
     }
 
@@ -129,12 +206,13 @@ impl Linear {
         match &self.inner {
             Inner::Plain(l) => l.weight().dtype(),
             Inner::Panels { w, .. } => w.dtype(),
+            Inner::Bf16 { w, .. } => w.dtype(),
         }
     }
 
-    /// Whether the weight is in panels (for tests and the bench's report).
+    /// Whether the weight is in panels, f32 or bf16 (for tests and the bench's report).
     pub fn is_panels(&self) -> bool {
-        matches!(self.inner, Inner::Panels { .. })
+        !matches!(self.inner, Inner::Plain(_))
     }
 }
 
@@ -144,6 +222,8 @@ impl Module for Linear {
         count_matmul(x.elem_count() / k.max(1), n, k);
         let (y, bias) = match &self.inner {
             Inner::Panels { w, bias } => return w.forward_biased(x, bias.as_ref()),
+            Inner::Bf16 { w, bias } if x.device().is_cpu() => return w.forward_biased(x, bias.as_ref()),
+            Inner::Bf16 { .. } => return Err(candle_core::Error::Msg(format!("a CPU bf16 weight with an input on {:?}", x.device()))),
             Inner::Plain(l) => match blas::get() {
                 Some(b)
                     if x.device().is_cpu() && x.dtype() == l.weight().dtype() && (x.dtype() == DType::F32 || (x.dtype() == DType::BF16 && b.has_bf16())) =>
@@ -173,6 +253,9 @@ pub enum Head {
 impl Head {
     /// Packs `weight` `[out, in]` when a loaded BLAS can (CPU, f32), or in panels (CPU f32).
     pub fn new(weight: Tensor) -> candle_core::Result<Self> {
+        if takes_bf16_panels(&weight, true) {
+            return Ok(Self::Linear(Linear::packed_as(weight, None, true)?));
+        }
         match blas::get() {
             Some(b) if weight.device().is_cpu() && b.can_pack(weight.dtype()) => Ok(Self::Packed(b.pack(&weight)?)),
             _ => Ok(Self::Linear(Linear::packed_as(weight, None, true)?)),
@@ -188,6 +271,15 @@ impl Head {
         match self {
             Self::Linear(l) => l.dtype(),
             Self::Packed(p) => p.dtype(),
+        }
+    }
+
+    /// The dtype its input must come in, for activations in `act`: bf16 panels take f32 rows
+    /// as they are (rounded as the product consumes them), everything else its own dtype.
+    pub fn input_dtype(&self, act: DType) -> DType {
+        match self {
+            Self::Linear(Linear { inner: Inner::Bf16 { .. } }) if act == DType::F32 => DType::F32,
+            _ => self.dtype(),
         }
     }
 }
@@ -212,6 +304,11 @@ impl Module for Head {
 pub enum Embedding {
     Plain(candle_nn::Embedding),
     Panels(std::sync::Arc<panels::PanelWeight>),
+    /// A bf16 matrix in bf16 panels; lookups come out in `dtype`.
+    Bf16 {
+        w: std::sync::Arc<bf16::Bf16Weight>,
+        dtype: DType,
+    },
 }
 
 impl Embedding {
@@ -223,6 +320,14 @@ impl Embedding {
 
     /// A matrix that is also the LM head: in panels where [`takes_panels`] for a head.
     pub fn tied(weight: Tensor) -> candle_core::Result<Self> {
+        Self::tied_as(weight, DType::BF16)
+    }
+
+    /// [`Self::tied`], a bf16 matrix's lookups given in `dtype` (the model's activations').
+    pub fn tied_as(weight: Tensor, dtype: DType) -> candle_core::Result<Self> {
+        if takes_bf16_panels(&weight, true) {
+            return Ok(Self::Bf16 { w: std::sync::Arc::new(bf16::Bf16Weight::pack(&weight)?), dtype });
+        }
         match takes_panels(&weight, true) {
             true => Ok(Self::Panels(std::sync::Arc::new(panels::PanelWeight::pack(&weight)?))),
             false => Self::new(weight),
@@ -234,6 +339,7 @@ impl Embedding {
         match self {
             Self::Plain(e) => Head::plain(e.embeddings().clone()),
             Self::Panels(w) => Head::Linear(Linear { inner: Inner::Panels { w: w.clone(), bias: None } }),
+            Self::Bf16 { w, .. } => Head::Linear(Linear { inner: Inner::Bf16 { w: w.clone(), bias: None } }),
         }
     }
 }
@@ -243,14 +349,18 @@ impl Module for Embedding {
     fn forward(&self, ids: &Tensor) -> candle_core::Result<Tensor> {
         match self {
             Self::Plain(e) => e.forward(ids),
-            Self::Panels(w) => {
-                let mut dims = ids.dims().to_vec();
-                dims.push(w.dims().1);
-                let rows = w.rows(&ids.flatten_all()?.to_dtype(DType::U32)?.to_vec1::<u32>()?)?;
-                Tensor::from_vec(rows, dims, ids.device())
-            }
+            Self::Panels(w) => gathered(ids, w.dims().1, |ids| w.rows(ids)),
+            Self::Bf16 { w, dtype } => gathered(ids, w.dims().1, |ids| w.rows(ids))?.to_dtype(*dtype),
         }
     }
+}
+
+/// `ids [..]` → `[.., d]` f32 from a lookup of rows by id.
+fn gathered(ids: &Tensor, d: usize, rows: impl FnOnce(&[u32]) -> candle_core::Result<Vec<f32>>) -> candle_core::Result<Tensor> {
+    let mut dims = ids.dims().to_vec();
+    dims.push(d);
+    let rows = rows(&ids.flatten_all()?.to_dtype(DType::U32)?.to_vec1::<u32>()?)?;
+    Tensor::from_vec(rows, dims, ids.device())
 }
 
 #[cfg(test)]
@@ -303,13 +413,26 @@ mod tests {
         Ok(())
     }
 
-    /// Weights the kernel cannot take stay plain: bf16 is packed by nothing but a BLAS.
+    /// A bf16 checkpoint Linear goes into bf16 panels (where panels are on) and takes f32
+    /// rows (f32 out) or bf16 rows (bf16 out), matching candle's bf16 product to its rounding.
     #[test]
-    fn a_bf16_linear_stays_plain() -> candle_core::Result<()> {
-        let w = Tensor::randn(0f32, 1.0, (8, 16), &Device::Cpu)?.to_dtype(DType::BF16)?;
-        let l = Linear::packed(w, None)?;
-        assert!(!l.is_panels());
-        assert_eq!((l.dims(), l.dtype()), ((8, 16), DType::BF16));
+    fn a_bf16_linear_takes_f32_and_bf16_rows() -> candle_core::Result<()> {
+        let w = Tensor::randn(0f32, 1.0, (40, 64), &Device::Cpu)?.to_dtype(DType::BF16)?;
+        let b = Tensor::randn(0f32, 1.0, 40, &Device::Cpu)?.to_dtype(DType::BF16)?;
+        let l = Linear::packed(w.clone(), Some(b.clone()))?;
+        assert_eq!(l.is_panels(), bf16_panels_enabled(false));
+        assert_eq!((l.dims(), l.dtype()), ((40, 64), DType::BF16));
+        let x = Tensor::randn(0f32, 1.0, (3, 64), &Device::Cpu)?.to_dtype(DType::BF16)?;
+        let want = Linear::new(w.to_dtype(DType::F32)?, Some(b.to_dtype(DType::F32)?)).forward(&x.to_dtype(DType::F32)?)?;
+        if !l.is_panels() {
+            return Ok(());
+        }
+        let y32 = l.forward(&x.to_dtype(DType::F32)?)?;
+        assert_eq!(y32.dtype(), DType::F32);
+        assert!(max_diff(&y32.to_dtype(DType::F32)?, &want) < 0.1, "{}", max_diff(&y32.to_dtype(DType::F32)?, &want));
+        let yb = l.forward(&x)?;
+        assert_eq!(yb.dtype(), DType::BF16);
+        assert!(max_diff(&yb.to_dtype(DType::F32)?, &want) < 0.1);
         Ok(())
     }
 }

@@ -141,6 +141,24 @@ pub fn gelu_erf(x: f32) -> f32 {
     0.5 * x * if x >= 0.0 { 2.0 - e } else { e }
 }
 
+/// `x` rounded to the nearest bf16, ties to even; NaN stays a (quiet) NaN.
+#[inline(always)]
+pub fn round_bf16(x: f32) -> u16 {
+    let u = x.to_bits();
+    let rounded = (u.wrapping_add(0x7fff + ((u >> 16) & 1)) >> 16) as u16;
+    if x.is_nan() {
+        ((u >> 16) as u16) | 0x40
+    } else {
+        rounded
+    }
+}
+
+// `src` rounded to bf16 bits (to nearest, ties to even) into `dst`: the rows a bf16 product
+// consumes, 16 lanes at a time.
+multiversion!(round_to_bf16(src: &[f32], dst: &mut [u16]) {
+    dst.iter_mut().zip(src).for_each(|(d, s)| *d = round_bf16(*s));
+});
+
 multiversion!(gelu_erf_inplace(xs: &mut [f32]) {
     for x in xs.iter_mut() {
         *x = gelu_erf(*x);

@@ -256,7 +256,14 @@ fn dit_config(cfg: &CogactConfig, override_type: Option<&str>, token_size: usize
 }
 
 impl CogAct {
+    /// Loads `dir`; bf16 on the CPU serves bf16 matrices beside f32 activations
+    /// ([`crate::nn::served_as`]).
     pub fn load(dir: &Path, opts: CogactOptions) -> Result<Self> {
+        let device = opts.device.clone();
+        crate::nn::served_as(opts.dtype, &device, |dtype| Self::load_in(dir, CogactOptions { dtype, ..opts }))
+    }
+
+    fn load_in(dir: &Path, opts: CogactOptions) -> Result<Self> {
         let cfg: CogactConfig = read_json(&dir.join("config.json"))?;
         let base = base_vlm(&cfg.vla.base_vlm)?;
         let vb = open_weights(dir, opts.dtype, &opts.device)?;

@@ -182,7 +182,14 @@ pub struct LlavaVla {
 }
 
 impl LlavaVla {
+    /// Loads `dir`; bf16 on the CPU serves bf16 matrices beside f32 activations
+    /// ([`crate::nn::served_as`]).
     pub fn load(dir: &Path, opts: LlavaOptions) -> Result<Self> {
+        let device = opts.device.clone();
+        crate::nn::served_as(opts.dtype, &device, |dtype| Self::load_in(dir, LlavaOptions { dtype, ..opts }))
+    }
+
+    fn load_in(dir: &Path, opts: LlavaOptions) -> Result<Self> {
         let raw = read_json(&dir.join("config.json"))?;
         let cfg: LlavaConfig = serde_json::from_value(raw.clone()).map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;
         cfg.check()?;

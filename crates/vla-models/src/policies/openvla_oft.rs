@@ -133,7 +133,14 @@ fn platform_chunk(action_dim: usize, proprio_dim: Option<usize>) -> usize {
 }
 
 impl OpenVlaOft {
+    /// Loads `dir`; bf16 on the CPU serves bf16 matrices beside f32 activations
+    /// ([`crate::nn::served_as`]).
     pub fn load(dir: &Path, opts: OftOptions) -> Result<Self> {
+        let device = opts.device.clone();
+        crate::nn::served_as(opts.dtype, &device, |dtype| Self::load_in(dir, OftOptions { dtype, ..opts }))
+    }
+
+    fn load_in(dir: &Path, opts: OftOptions) -> Result<Self> {
         let cfg: OftConfig = read_json(&dir.join("config.json"))?;
         if cfg.model_type != "openvla" {
             return Err(Error::Config(format!("{}: model_type `{}` is not `openvla`", dir.display(), cfg.model_type)));

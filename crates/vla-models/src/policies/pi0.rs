@@ -256,7 +256,14 @@ fn invalid(i: usize, field: &str, message: String) -> Error {
 }
 
 impl Pi0 {
+    /// Loads `dir`; bf16 on the CPU serves bf16 matrices beside f32 activations
+    /// ([`crate::nn::served_as`]).
     pub fn load(dir: &Path, opts: Pi0Options) -> Result<Self> {
+        let device = opts.device.clone();
+        crate::nn::served_as(opts.dtype, &device, |dtype| Self::load_in(dir, Pi0Options { dtype, ..opts }))
+    }
+
+    fn load_in(dir: &Path, opts: Pi0Options) -> Result<Self> {
         let cfg = Pi0Config::load(dir)?;
         let (vb, p) = open_weights(dir, opts.dtype, &opts.device)?;
         let pg = vb.pp(format!("{p}{ROOT}.paligemma.model"));
