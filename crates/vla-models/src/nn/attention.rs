@@ -341,6 +341,11 @@ mod tests {
             vla_testkit::skip("bf16 attention products", "this CPU has no bf16 tier (AMX, AVX512-BF16)", vla_testkit::Missing::Environment);
             return Ok(());
         }
+        if blas::get().is_some() {
+            // A loaded BLAS runs the attention core in f32 whatever the products' dtype.
+            vla_testkit::skip("bf16 attention products", "a system BLAS runs the attention core", vla_testkit::Missing::Environment);
+            return Ok(());
+        }
         let dev = Device::Cpu;
         let (q, k, v) = (
             Tensor::randn(0f32, 1.0, (1, 4, 70, 32), &dev)?,
