@@ -71,6 +71,15 @@ def observations(pb, info, steps, instruction, seed, bad_frames=()):
         yield obs
 
 
+def pick_model(stub, pb, name, metadata):
+    """The named model's info (the first one served when `name` is empty)."""
+    models = stub.ListModels(pb.ListModelsRequest(), metadata=metadata, timeout=10).models
+    info = next((m for m in models if m.name == name), None) if name else models[0]
+    if info is None:
+        raise SystemExit(f"no model {name!r}; serving {[m.name for m in models]}")
+    return info
+
+
 def frame_error(chunk):
     """The chunk's per-frame error as a dict, or None when the frame was answered."""
     if not chunk.HasField("error"):
@@ -95,12 +104,9 @@ def main():
     metadata = [("authorization", f"Bearer {args.token}")] if args.token else []
     with grpc.insecure_channel(args.server) as channel:
         stub = pb_grpc.PolicyServiceStub(channel)
-        models = stub.ListModels(pb.ListModelsRequest(), metadata=metadata, timeout=10).models
-        info = next((m for m in models if m.name == args.model), None) if args.model else models[0]
-        if info is None:
-            raise SystemExit(f"no model {args.model!r}; serving {[m.name for m in models]}")
+        info = pick_model(stub, pb, args.model, metadata)
         started = time.time()
-        timesteps, shapes, injected, errors = [], set(), 0, []
+        timesteps, shapes, injected, errors, alerts, entropies = [], set(), 0, [], 0, []
         frames = observations(pb, info, args.steps, args.instruction, args.seed, set(args.bad_frame))
         for chunk in stub.Session(frames, metadata=metadata, timeout=120):
             timesteps.append(chunk.timestep)
@@ -111,6 +117,10 @@ def main():
                 continue
             shapes.add(tuple(chunk.shape))
             injected += sum(layer.injected for layer in chunk.trace.layers)
+            # Every answered chunk says how sure the policy was (no trace needed).
+            alerts += chunk.needs_attention
+            if chunk.uncertainty.computed:
+                entropies.append(chunk.uncertainty.mean_entropy)
         elapsed = time.time() - started
     print(json.dumps({
         "model": info.name,
@@ -119,6 +129,8 @@ def main():
         "shapes": sorted(list(s) for s in shapes),
         "injected_layers": injected,
         "errors": errors,
+        "needs_attention": alerts,
+        "mean_entropy": round(sum(entropies) / len(entropies), 4) if entropies else None,
         "hz": round(len(timesteps) / elapsed, 2) if elapsed > 0 else None,
     }))
 

@@ -213,6 +213,59 @@ async fn a_model_that_fails_to_load_does_not_take_the_others_down() {
     .await
 }
 
+/// Sets the LLM depth the OpenVLA-OFT loader reads (`text_config.num_hidden_layers`).
+fn set_llm_layers(dir: &Path, layers: usize) {
+    let path = dir.join("config.json");
+    let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    cfg["text_config"]["num_hidden_layers"] = json!(layers);
+    std::fs::write(&path, cfg.to_string()).unwrap();
+}
+
+/// Issue 24 item 7: a `config.json` with fewer layers than the weights loaded silently and
+/// served a truncated model; more layers than the weights named only a tensor.
+#[test]
+fn a_config_whose_layers_differ_from_the_weights_fails_to_load_naming_the_layers() {
+    let root = tempfile::tempdir().unwrap();
+    for (layers, want) in [
+        (2, "weights hold layers 0–3 of `language_model.model.layers`, config.json says 2"),
+        (0, "weights hold layers 0–3 of `language_model.model.layers`, config.json says 0"),
+        (6, "missing tensor `language_model.model.layers.4.input_layernorm.weight` (expected shape [64]): weights hold layers 0–3, config.json says 6"),
+    ] {
+        let dir = synth(root.path(), &format!("layers{layers}"));
+        set_llm_layers(&dir, layers);
+        let (status, err) = run_until_exit(&model_toml("cut", &dir));
+        assert!(!status.success(), "{layers} layers: exit {status:?}");
+        assert!(err.contains("model `cut`") && err.contains(want), "{layers} layers: {err}");
+    }
+}
+
+#[tokio::test]
+async fn allow_unused_weights_serves_a_deliberately_truncated_model_with_a_warning() {
+    bounded(async {
+        let root = tempfile::tempdir().unwrap();
+        for layers in [2, 0] {
+            let dir = synth(root.path(), &format!("cut{layers}"));
+            set_llm_layers(&dir, layers);
+            let s = Server::with_config(&format!("{}allow_unused_weights = true\n", model_toml("cut", &dir))).ready().await;
+            let mut body = predict_body();
+            if layers == 0 {
+                // UaOR needs a layer to act in; the bare truncated model still answers.
+                body["uaor"] = json!({"enabled": false});
+            }
+            let (status, v) = post(&reqwest::Client::new(), &format!("{}/v1/predict", s.rest), &body).await;
+            assert_eq!(status, 200, "{layers} layers: {v}");
+            assert_eq!(v["shape"], json!([8, 7]), "{layers} layers: {v}");
+            if layers > 0 {
+                assert_eq!(v["trace"]["layers"].as_array().map_or(0, Vec::len), layers, "the truncated model answered: {v}");
+            }
+            let log = s.log();
+            let warning = log.lines().find(|l| l.contains("WARN") && l.contains("allow_unused_weights = true"));
+            assert!(warning.is_some_and(|w| w.contains("weights hold layers 0–3")), "no warning naming the layers:\n{log}");
+        }
+    })
+    .await
+}
+
 /// Needs the engine's fault hook: `cargo test -p vla-serve --features fault-injection --test e2e_faults`.
 #[cfg(feature = "fault-injection")]
 mod panics {

@@ -287,3 +287,37 @@ async fn an_oversized_openpi_frame_is_closed_with_1009_and_a_reason() {
     })
     .await
 }
+
+/// Issue 22 on the websocket: every answer carries `uncertainty` (UaOR off here: not
+/// computed) and `timeline`; with `timestep` and `delay_steps` the connection joins each chunk
+/// to its last one, and a bad knob is a text error while the connection serves on.
+#[tokio::test]
+async fn openpi_answers_carry_uncertainty_and_join_on_the_connection() {
+    bounded(async {
+        let s = server().ready().await;
+        let openpi = s.openpi.clone().expect("openpi= in the listening line");
+        let (mut ws, _) = tokio_tungstenite::connect_async(openpi.replace("http://", "ws://")).await.unwrap();
+        binary(&mut ws).await;
+        let exp = fixture_expected("pi0");
+        let obs = &exp["observations"][0];
+        let frame = |t: u64, d: u64| pack(&libero_obs(obs, vec![("timestep", Value::from(t)), ("delay_steps", Value::from(d)), ("seed", Value::from(t))]));
+        ws.send(Message::Binary(frame(10, 3).into())).await.unwrap();
+        let first = binary(&mut ws).await;
+        let u = get(&first, "uncertainty");
+        assert_eq!((get(u, "computed").as_bool(), get(&first, "needs_attention").as_bool()), (Some(false), Some(false)));
+        assert!(get(u, "mean_entropy").is_nil());
+        assert_eq!(get(get(&first, "timeline"), "start_timestep").as_u64(), Some(10));
+        ws.send(Message::Binary(frame(20, 3).into())).await.unwrap();
+        let second = binary(&mut ws).await;
+        let t = get(&second, "timeline");
+        assert_eq!((get(t, "frozen_steps").as_u64(), get(t, "join").as_str()), (Some(3), Some("crossfade")));
+        let (a, b) = (actions(&first), actions(&second));
+        assert_eq!(b.as_array().unwrap()[..3], a.as_array().unwrap()[10..13], "the frozen rows are the committed ones");
+        ws.send(Message::Binary(frame(30, 50).into())).await.unwrap();
+        let (code, field, _) = text_error(&mut ws, "delay past the horizon").await;
+        assert_eq!((code.as_str(), field.as_str()), ("invalid_argument", "delay_steps"));
+        ws.send(Message::Binary(frame(40, 3).into())).await.unwrap();
+        assert_eq!(get(get(&binary(&mut ws).await, "timeline"), "start_timestep").as_u64(), Some(40));
+    })
+    .await
+}

@@ -11,12 +11,14 @@ mod host;
 pub mod inject;
 pub mod params;
 pub mod rng;
+pub mod summary;
 
 pub use controller::{Controller, LayerTrace, SampleRequest, Trace};
 pub use entropy::{action_entropy, normalized_topk_entropy};
 pub use inject::{build_memory, reinject, Memory};
 pub use params::{Extractor, Location, MemoryParts, Params, Phi, Site, Trigger};
 pub use rng::SplitMix64;
+pub use summary::{summarize, Uncertainty};
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {

@@ -24,6 +24,12 @@ pub enum Error {
     Config(String),
     #[error("missing tensor `{name}` (expected shape {expected:?})")]
     MissingTensor { name: String, expected: Vec<usize> },
+    /// A layer the config builds that the weights end before (strict weights).
+    #[error("missing tensor `{name}` (expected shape {expected:?}): weights hold layers {held}, config.json says {configured}")]
+    MissingLayers { name: String, expected: Vec<usize>, held: String, configured: usize },
+    /// Tensors of a checkpoint that the model its config describes never reads (strict weights).
+    #[error("checkpoint {path}: {summary} (allow_unused_weights = true loads it anyway, for a deliberately truncated model)")]
+    UnusedTensors { path: PathBuf, summary: String },
     #[error("tensor `{name}`: expected shape {expected:?}, found {found:?}")]
     ShapeMismatch { name: String, expected: Vec<usize>, found: Vec<usize> },
     #[error("checkpoint {path}: {message}")]

@@ -4,6 +4,7 @@
 //! [`policies`] compose the shared modules: [`decoder`], [`vision`], heads and [`checkpoint`].
 
 pub mod checkpoint;
+pub mod chunking;
 pub mod decoder;
 pub mod ensemble;
 pub mod error;

@@ -7,7 +7,7 @@
 //! (`get_intermediate_layers(n={len(blocks) - 2})`), so later blocks, the final `norm` and
 //! SigLIP's `attn_pool` are never loaded.
 
-use crate::checkpoint::get_checked;
+use crate::checkpoint::{get_checked, missing_layer};
 use crate::nn::Linear;
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
@@ -334,7 +334,8 @@ impl VisionTransformer {
         let weight = get_checked(&conv, &[d, 3, p, p], "weight")?.reshape((d, 3 * p * p))?;
         let bias = get_checked(&conv, &[d], "bias")?;
         let pos_len = cfg.num_patches() + if cfg.no_embed_class { 0 } else { cfg.num_prefix_tokens() };
-        let blocks = (0..num_blocks).map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")))).collect::<Result<Vec<_>>>()?;
+        let list = vb.pp("blocks");
+        let blocks = (0..num_blocks).map(|i| Block::new(cfg, list.pp(i)).map_err(|e| missing_layer(e, &list, i, cfg.depth))).collect::<Result<Vec<_>>>()?;
         Ok(Self {
             cfg: cfg.clone(),
             patch_embed: Linear::packed(weight, Some(bias))?,
@@ -351,6 +352,15 @@ impl VisionTransformer {
 
     pub fn num_loaded_blocks(&self) -> usize {
         self.blocks.len()
+    }
+
+    /// What a timm checkpoint of this ViT at `prefix` holds that the truncated model never
+    /// reads (strict weights): the blocks after the read-out (Prismatic: the last one), the
+    /// final `norm` that follows them, and SigLIP's MAP pooling head `attn_pool`, which pools
+    /// the final features into the one vector Prismatic does not use.
+    pub fn never_read(&self, prefix: &str) -> Vec<String> {
+        let later = (self.blocks.len()..self.cfg.depth).map(|i| format!("{prefix}.blocks.{i}.*"));
+        later.chain([format!("{prefix}.norm.*"), format!("{prefix}.attn_pool.*")]).collect()
     }
 
     /// Output of block `block_index` (blocks `0..=block_index` run), prefix tokens removed:
@@ -474,6 +484,12 @@ impl FusedBackbone {
 
     pub fn fused_featurizer(&self) -> Option<&VisionTransformer> {
         self.fused_featurizer.as_ref()
+    }
+
+    /// [`VisionTransformer::never_read`] of both ViTs, at `prefixes` (featurizer, fused).
+    pub fn never_read(&self, prefixes: [&str; 2]) -> Vec<String> {
+        let vits = std::iter::once(&self.featurizer).chain(self.fused_featurizer.as_ref());
+        vits.zip(prefixes).flat_map(|(vit, prefix)| vit.never_read(prefix)).collect()
     }
 
     /// `[B, channels_per_image·n, H, W]` (images primary, then wrist) →

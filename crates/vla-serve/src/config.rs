@@ -7,6 +7,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
+use crate::request::chunking::{ChunkingConfig, RtcOverrides};
 use crate::request::overrides::{describe_param_error, UaorOverrides};
 
 /// The checkpoint spec of the built-in demo policy (synthesized, random weights).
@@ -209,6 +210,28 @@ pub struct ModelConfig {
     /// instructions are under 40 tokens, and π0's tokenizer keeps 48 in all.
     #[serde(default = "default_max_instruction_tokens")]
     pub max_instruction_tokens: usize,
+    /// Load a checkpoint that holds tensors the config does not use (say, a `config.json` cut
+    /// to fewer layers on purpose), with a warning. Off: the load fails naming them, since a
+    /// config that disagrees with its weights serves a different model.
+    #[serde(default)]
+    pub allow_unused_weights: bool,
+    /// The uncertainty every answer carries: when an answer asks for attention.
+    #[serde(default)]
+    pub uncertainty: UncertaintyConfig,
+    /// How streams join this model's chunks: control rate, cross-fade.
+    #[serde(default)]
+    pub chunking: ChunkingConfig,
+    /// π0: real-time-chunking guidance toward the committed actions; absent = off.
+    pub rtc: Option<RtcOverrides>,
+}
+
+/// `[models.uncertainty]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UncertaintyConfig {
+    /// An answer whose mean Action Entropy is above this says `needs_attention: true` and
+    /// counts in `vla_uncertainty_alerts_total`; absent = never.
+    pub alert: Option<f32>,
 }
 
 fn default_max_instruction_tokens() -> usize {
@@ -282,6 +305,10 @@ impl Config {
                 action_model_type: None,
                 lens_dtype: None,
                 max_instruction_tokens: default_max_instruction_tokens(),
+                allow_unused_weights: false,
+                uncertainty: UncertaintyConfig::default(),
+                chunking: ChunkingConfig::default(),
+                rtc: None,
             }],
         }
     }
@@ -339,6 +366,15 @@ impl Config {
                 if e.horizon == 0 || !e.alpha.is_finite() {
                     return Err(format!("key `{key}.ensemble`: horizon {} must be >= 1 and alpha {} finite", e.horizon, e.alpha));
                 }
+            }
+            if let Some(hz) = m.chunking.control_hz.filter(|hz| !hz.is_finite() || *hz <= 0.0) {
+                return Err(format!("key `{key}.chunking.control_hz`: must be finite and > 0, got {hz}"));
+            }
+            if let Some(b) = m.rtc.and_then(|r| r.max_guidance).filter(|b| !b.is_finite() || *b < 0.0) {
+                return Err(format!("key `{key}.rtc.max_guidance`: must be finite and >= 0, got {b}"));
+            }
+            if let Some(a) = m.uncertainty.alert.filter(|a| !(0.0..=1.0).contains(a)) {
+                return Err(format!("key `{key}.uncertainty.alert`: {a} is outside [0, 1] (entropies are normalized)"));
             }
             m.default_uaor().map_err(|e| format!("key `{}`", describe_param_error(&format!("{key}.uaor"), e)))?;
         }

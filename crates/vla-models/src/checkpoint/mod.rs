@@ -11,6 +11,9 @@
 //! - [`DatasetStatistics`] (OFT/CogACT `dataset_statistics.json`) and
 //!   [`load_openpi_norm_stats`] (π0 `assets/<id>/norm_stats.json`), [`RobotObsStats`] (CALVIN
 //!   `statistics.yaml`, LLaVA-VLA): normalization statistics.
+//! - [`WeightUse`], [`missing_layer`]: strict weights (every tensor read by the model its
+//!   config describes, apart from each family's documented exceptions; every layer it builds
+//!   present), with errors that say which layers the weights hold.
 //! - [`load_tokenizer`] / [`token_id`]: `tokenizer.json`.
 //! - [`convert_checkpoint`]: a torch `.pt` checkpoint's inference tensors as safetensors
 //!   shards ([`ShardWriter`], which `synth` writes with too).
@@ -19,6 +22,7 @@
 
 mod resolve;
 mod stats;
+mod strict;
 mod tokenizer;
 mod torch;
 mod weights;
@@ -26,6 +30,7 @@ mod write;
 
 pub use resolve::{cache_repo_dir, parse_hf_spec, resolve, resolve_with, HfSpec, HubOptions};
 pub use stats::{load_openpi_norm_stats, openpi_norm_stats_path, DatasetStatistics, DatasetStats, NormStats, RobotObsStats};
+pub use strict::{missing_layer, WeightUse};
 pub use tokenizer::{load_tokenizer, token_id, Tokenizer};
 pub use torch::{find_oft_head, find_single_file, load_state_dict, read_nested_state_dict, strip_prefix, HeadFile, TorchArchive, TorchTensorInfo};
 pub(crate) use weights::zeroed_f32;

@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 use candle_core::pickle::{Object, Stack};
 use candle_core::{DType, Device, Tensor};
 
+use super::strict::WeightUse;
 use super::weights::Weights;
 use crate::{Error, Result};
 
@@ -303,8 +304,9 @@ impl candle_nn::var_builder::SimpleBackend for ArchiveBackend {
 }
 
 impl TorchArchive {
-    /// A var builder over the tensors under `root` (`None` = all), read on demand.
-    pub fn into_var_builder(self, root: Option<&str>, dtype: DType, device: &Device) -> Result<candle_nn::VarBuilder<'static>> {
+    /// A var builder over the tensors under `root` (`None` = all), read on demand, and the
+    /// [`WeightUse`] of those tensors (named relative to `root`) for the strict-weights check.
+    pub fn into_var_builder(self, root: Option<&str>, dtype: DType, device: &Device) -> Result<(candle_nn::VarBuilder<'static>, WeightUse)> {
         let prefix = root.map(|r| format!("{r}.")).unwrap_or_default();
         if !prefix.is_empty() && !self.has_prefix(&prefix) {
             return Err(Error::Checkpoint {
@@ -312,8 +314,9 @@ impl TorchArchive {
                 message: format!("no tensors under `{}`; top-level entries with tensors: {:?}", &prefix[..prefix.len() - 1], self.top_level()),
             });
         }
-        let backend = ArchiveBackend { archive: self, prefix };
-        Ok(candle_nn::VarBuilder::from_backend(Box::new(backend), dtype, device.clone()))
+        let names = self.keys().filter_map(|k| k.strip_prefix(&prefix)).map(str::to_string).collect();
+        let path = self.path.clone();
+        Ok(WeightUse::logged(ArchiveBackend { archive: self, prefix }, names, &path, dtype, device))
     }
 }
 

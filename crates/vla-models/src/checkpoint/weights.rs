@@ -18,6 +18,7 @@ use candle_nn::VarBuilder;
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
+use super::strict::WeightUse;
 use crate::{Error, Result};
 
 /// The single-file name.
@@ -270,6 +271,12 @@ impl Weights {
     /// Use [`get_checked`] on it for typed missing/shape errors.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
         Ok(VarBuilder::from_backend(Box::new(self.reader.clone()), dtype, device.clone()))
+    }
+
+    /// [`var_builder`](Self::var_builder) logging every tensor read, with the
+    /// [`WeightUse`] that, once the model is built, refuses the tensors it never read.
+    pub fn logged_var_builder(&self, dtype: DType, device: &Device) -> (VarBuilder<'static>, WeightUse) {
+        WeightUse::logged(self.reader.clone(), self.keys().map(str::to_string).collect(), &self.dir, dtype, device)
     }
 }
 

@@ -12,6 +12,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 use std::sync::Arc;
 
+use crate::checkpoint::missing_layer;
 use crate::nn::{get_matrix, Embedding, Head};
 use ::uaor::Site;
 
@@ -136,7 +137,8 @@ impl Decoder {
             }
             false => None,
         };
-        let layers = (0..cfg.num_hidden_layers).map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}")))).collect::<Result<Vec<_>>>()?;
+        let (list, n) = (vb.pp("layers"), cfg.num_hidden_layers);
+        let layers = (0..n).map(|i| DecoderLayer::new(cfg, list.pp(i)).map_err(|e| missing_layer(e, &list, i, n))).collect::<Result<Vec<_>>>()?;
         let norm = RmsNorm::new(d, cfg.rms_norm_eps, cfg.arch()?, vb.pp("norm"))?;
         let lm_head = match lm_head {
             LmHead::Tied => embed_tokens.as_ref().map(|e| Arc::new(e.head())),
@@ -170,6 +172,13 @@ impl Decoder {
         let cfg = DecoderConfig::from_json(&text)?;
         let vb = crate::checkpoint::Weights::open(dir)?.var_builder(dtype, device)?;
         Self::load_causal_lm(&cfg, vb)
+    }
+
+    /// What an HF checkpoint of a decoder at `prefix` (its `model`) may hold that loading never
+    /// reads (strict weights): transformers before 4.31 saved each layer's rotary `inv_freq`
+    /// buffer, which the decoder recomputes from `rope_theta`.
+    pub fn never_read(prefix: &str) -> Vec<String> {
+        vec![format!("{prefix}.layers.*.self_attn.rotary_emb.inv_freq")]
     }
 
     pub fn config(&self) -> &DecoderConfig {

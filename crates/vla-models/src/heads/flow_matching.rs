@@ -134,9 +134,6 @@ impl FlowMatchingExpert {
     /// `x ← x + dt·v(x, t)`, `t ← t + dt`, `dt = −1/steps`, while `t ≥ −dt/2`, with `t` and
     /// `dt` in f32 as upstream (so the step count matches it for any `steps`).
     pub fn sample(&self, prefix: &Prefix, state: &Tensor, noise: Tensor, steps: usize) -> Result<Tensor> {
-        if steps == 0 {
-            return Err(Error::InvalidInput { field: "steps".into(), message: "need at least one denoising step".into() });
-        }
         let (b, h, a) = noise.dims3()?;
         if h != self.cfg.horizon || a != self.cfg.action_dim || prefix.valid.len() != b || state.dims() != [b, a] {
             return Err(Error::InvalidInput {
@@ -154,16 +151,26 @@ impl FlowMatchingExpert {
         }
         let mask = self.suffix_mask(prefix.valid);
         let positions = self.suffix_positions(prefix.valid);
-        let dt = -1.0f32 / steps as f32;
-        let mut t = 1.0f32;
-        let mut x = noise;
-        while t >= -dt / 2.0 {
-            let v = self.velocity(prefix, &mask, &positions, state, &x, t)?;
-            x = (x + (v * dt as f64)?)?;
-            t += dt;
-        }
-        Ok(x)
+        euler(noise, steps, |x, t| self.velocity(prefix, &mask, &positions, state, x, t))
     }
+}
+
+/// π0's Euler integration from t = 1 (noise): `x ← x + dt·v(x, t)`, `t ← t + dt`,
+/// `dt = −1/steps`, while `t ≥ −dt/2`, with `t` and `dt` in f32 as upstream (so the step count
+/// matches it for any `steps`). The guided sampler (RTC) runs the same loop.
+pub fn euler(noise: Tensor, steps: usize, mut velocity: impl FnMut(&Tensor, f32) -> Result<Tensor>) -> Result<Tensor> {
+    if steps == 0 {
+        return Err(Error::InvalidInput { field: "steps".into(), message: "need at least one denoising step".into() });
+    }
+    let dt = -1.0f32 / steps as f32;
+    let mut t = 1.0f32;
+    let mut x = noise;
+    while t >= -dt / 2.0 {
+        let v = velocity(&x, t)?;
+        x = (x + (v * dt as f64)?)?;
+        t += dt;
+    }
+    Ok(x)
 }
 
 #[cfg(test)]

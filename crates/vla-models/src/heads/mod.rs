@@ -4,6 +4,7 @@
 pub mod dit;
 pub mod flow_matching;
 mod mlp_resnet;
+pub mod rtc;
 
 pub use dit::{Dit, DitConfig, SamplerKind, SamplingConfig, SamplingPlan};
 pub use flow_matching::{FlowMatchingConfig, FlowMatchingExpert};

@@ -21,8 +21,8 @@ use uaor::{Controller, Params, SampleRequest, Trace};
 
 use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction, SamplingInfo};
 use crate::checkpoint::{
-    find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, TorchLayout, Weights, INDEX_FILE,
-    SINGLE_FILE,
+    find_single_file, get_checked, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, TorchArchive, TorchLayout, WeightUse, Weights,
+    INDEX_FILE, SINGLE_FILE,
 };
 use crate::decoder::{pad_batch, AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
 use crate::heads::{Dit, DitConfig, SamplerKind, SamplingConfig, SamplingPlan};
@@ -114,6 +114,8 @@ pub struct CogactOptions {
     /// Default sampler, steps and guidance (requests may override steps and guidance).
     pub sampling: SamplingConfig,
     pub default_uaor: Option<Params>,
+    /// Load even when the checkpoint holds tensors the config does not use, with a warning.
+    pub allow_unused_weights: bool,
 }
 
 impl Default for CogactOptions {
@@ -126,6 +128,7 @@ impl Default for CogactOptions {
             tokenizer: None,
             sampling: SamplingConfig::default(),
             default_uaor: None,
+            allow_unused_weights: false,
         }
     }
 }
@@ -163,10 +166,11 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     serde_json::from_str(&text).map_err(|source| Error::Json { path: path.into(), source })
 }
 
-/// The converted safetensors when present, else the one `checkpoints/*.pt` (read lazily).
-fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<VarBuilder<'static>> {
+/// The converted safetensors when present, else the one `checkpoints/*.pt` (read lazily),
+/// with the log of what the model reads.
+fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<(VarBuilder<'static>, WeightUse)> {
     if dir.join(SINGLE_FILE).is_file() || dir.join(INDEX_FILE).is_file() {
-        return Weights::open(dir)?.var_builder(dtype, dev);
+        return Ok(Weights::open(dir)?.logged_var_builder(dtype, dev));
     }
     let ckpts = dir.join(TORCH_LAYOUT.dir);
     if !ckpts.is_dir() {
@@ -190,6 +194,18 @@ fn vision_config(cfg: &CogactConfig, base: &BaseVlm) -> PrismaticVisionConfig {
         use_fused_vision_backbone: true,
         timm_model_args: cfg.timm_model_args.clone(),
     }
+}
+
+/// The official layout's tensors that inference never reads (strict weights): the ViTs' parts
+/// behind Prismatic's read-out, the LLM's rotary buffers, the DiT's `history_embedder`
+/// (upstream builds it but feeds no action history: `past_action_window_size` must be 0), and
+/// `ema_diffusion`, the EMA copy of the action model that training with `use_ema` saves beside
+/// `action_model` (which inference uses, as upstream's `load_vla` does).
+fn never_read(vision: &FusedBackbone) -> Vec<String> {
+    let mut names = vision.never_read(["vision_backbone.dino_featurizer", "vision_backbone.siglip_featurizer"]);
+    names.extend(Decoder::never_read("llm_backbone.llm.model"));
+    names.extend(["action_model.net.history_embedder.*", "ema_diffusion.*"].map(String::from));
+    names
 }
 
 /// DINOv2 + SigLIP under CogACT's `dino_featurizer` / `siglip_featurizer` names.
@@ -266,7 +282,7 @@ impl CogAct {
     fn load_in(dir: &Path, opts: CogactOptions) -> Result<Self> {
         let cfg: CogactConfig = read_json(&dir.join("config.json"))?;
         let base = base_vlm(&cfg.vla.base_vlm)?;
-        let vb = open_weights(dir, opts.dtype, &opts.device)?;
+        let (vb, used) = open_weights(dir, opts.dtype, &opts.device)?;
         let vision = load_vision(&cfg, &base, &vb)?;
         let text = match &cfg.text_config {
             Some(t) => t.clone(),
@@ -279,6 +295,7 @@ impl CogAct {
             return Err(Error::Config(format!("action model token_size {} != LLM hidden size {}", dit_cfg.token_size, text.hidden_size)));
         }
         let dit = Dit::new(&dit_cfg, vb.pp("action_model.net"))?;
+        used.check(&never_read(&vision), opts.allow_unused_weights)?;
         let stats = DatasetStatistics::load(dir)?;
         let action_stats = stats.select(opts.unnorm_key.as_deref())?.action.clone();
         let tokenizer = load_tokenizer(opts.tokenizer.as_deref().unwrap_or(dir))?;

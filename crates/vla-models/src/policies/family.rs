@@ -33,6 +33,9 @@ pub struct LoadChoices {
     pub device: Device,
     /// The process's CPU kernels (checked against any earlier load's; see [`crate::nn::kernels`]).
     pub kernels: crate::nn::kernels::CpuKernels,
+    /// Load a checkpoint holding tensors its config does not use (deliberate truncation), with
+    /// a warning; off: an error naming them ([`crate::checkpoint::WeightUse::check`]).
+    pub allow_unused_weights: bool,
 }
 
 impl LoadChoices {
@@ -51,6 +54,7 @@ impl LoadChoices {
             lens_dtype: None,
             device: Device::Cpu,
             kernels: crate::nn::kernels::chosen().clone(),
+            allow_unused_weights: false,
         }
     }
 }
@@ -106,6 +110,7 @@ fn load_family(spec: &str, choices: &LoadChoices) -> Result<Box<dyn Policy>> {
                 center_crop: choices.center_crop.unwrap_or(d.center_crop),
                 default_uaor: choices.default_uaor.clone(),
                 libero_gripper: choices.libero_gripper,
+                allow_unused_weights: choices.allow_unused_weights,
                 ..d
             };
             Ok(Box::new(OpenVlaOft::load(&dir, opts).map_err(context("OpenVLA-OFT"))?))
@@ -116,6 +121,7 @@ fn load_family(spec: &str, choices: &LoadChoices) -> Result<Box<dyn Policy>> {
                 device: choices.device.clone(),
                 statistics: choices.statistics.clone(),
                 default_uaor: choices.default_uaor.clone(),
+                allow_unused_weights: choices.allow_unused_weights,
                 ..LlavaOptions::default()
             };
             Ok(Box::new(LlavaVla::load(&dir, opts).map_err(context("LLaVA-VLA"))?))
@@ -128,6 +134,7 @@ fn load_family(spec: &str, choices: &LoadChoices) -> Result<Box<dyn Policy>> {
                 tokenizer: choices.tokenizer.clone(),
                 default_uaor: choices.default_uaor.clone(),
                 action_model_type: choices.action_model_type.clone(),
+                allow_unused_weights: choices.allow_unused_weights,
                 ..CogactOptions::default()
             };
             Ok(Box::new(CogAct::load(&dir, opts).map_err(context("CogACT"))?))
@@ -139,6 +146,7 @@ fn load_family(spec: &str, choices: &LoadChoices) -> Result<Box<dyn Policy>> {
                 asset_id: choices.unnorm_key.clone(),
                 tokenizer: choices.tokenizer.clone(),
                 default_uaor: choices.default_uaor.clone(),
+                allow_unused_weights: choices.allow_unused_weights,
             };
             Ok(Box::new(Pi0::load(&dir, opts).map_err(context("π0"))?))
         }

@@ -45,11 +45,13 @@ pub struct LlavaOptions {
     /// Whether `image_newline` is part of the UaOR memory (spec open question; default yes).
     pub newline_in_memory: bool,
     pub default_uaor: Option<uaor::Params>,
+    /// Load even when the checkpoint holds tensors the config does not use, with a warning.
+    pub allow_unused_weights: bool,
 }
 
 impl Default for LlavaOptions {
     fn default() -> Self {
-        Self { dtype: DType::BF16, device: Device::Cpu, statistics: None, newline_in_memory: true, default_uaor: None }
+        Self { dtype: DType::BF16, device: Device::Cpu, statistics: None, newline_in_memory: true, default_uaor: None, allow_unused_weights: false }
     }
 }
 
@@ -194,13 +196,15 @@ impl LlavaVla {
         let cfg: LlavaConfig = serde_json::from_value(raw.clone()).map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;
         cfg.check()?;
         let text = decoder_config(&raw)?;
-        let vb = Weights::open(dir)?.var_builder(opts.dtype, &opts.device)?;
+        let (vb, used) = Weights::open(dir)?.logged_var_builder(opts.dtype, &opts.device);
         let tower = Self::load_tower(&cfg, &vb)?;
         let projector = Self::load_projector(tower.config().hidden_size, &vb)?;
         let d = text.hidden_size;
         let newline = cfg.appends_newline()?.then(|| get_checked(&vb.pp("model"), d, "image_newline")).transpose()?;
-        let head = if text.tied_embeddings()? { LmHead::Tied } else { LmHead::Separate(vb.pp("lm_head")) };
+        let tied = text.tied_embeddings()?;
+        let head = if tied { LmHead::Tied } else { LmHead::Separate(vb.pp("lm_head")) };
         let decoder = Decoder::new(&text, vb.pp("model"), head)?;
+        used.check(&Self::never_read(&tower, tied), opts.allow_unused_weights)?;
         let tokenizer = load_tokenizer(dir)?;
         let bins = BinTokenizer::new(tokenizer.get_vocab_size(false))?;
         let stats_path = match &opts.statistics {
@@ -231,6 +235,16 @@ impl LlavaVla {
         let tc = cfg.tower()?;
         let stored = tc.num_hidden_layers.checked_sub(1).filter(|&n| n > 0).ok_or_else(|| Error::Config("vision tower needs ≥ 2 configured layers".into()))?;
         SiglipHf::new(&tc, stored, vb.pp("model.vision_tower.vision_tower.vision_model"))
+    }
+
+    /// The official layout's tensors that inference never reads (strict weights): the tower's
+    /// parts after LLaVA's read-out, the LLM's rotary buffers and, with tied embeddings, a
+    /// saved `lm_head.weight` (the head is `embed_tokens`, as transformers ties it).
+    fn never_read(tower: &SiglipHf, tied: bool) -> Vec<String> {
+        let mut names = tower.never_read("model.vision_tower.vision_tower.vision_model");
+        names.extend(Decoder::never_read("model"));
+        names.extend(tied.then(|| "lm_head.weight".to_string()));
+        names
     }
 
     /// `mlp2x_gelu` is `nn.Sequential(Linear, GELU, Linear)`: keys `.0` and `.2`.

@@ -82,6 +82,8 @@ pub struct PredictOptions {
     pub steps: Option<usize>,
     /// Diffusion heads: classifier-free guidance scale (`None` = the model's default).
     pub guidance: Option<f32>,
+    /// Flow-matching heads (π0): real-time-chunking guidance toward committed actions.
+    pub rtc: Option<crate::chunking::GuideRequest>,
 }
 
 /// Per-layer trace of one forward, or one per decoding step (autoregressive models).
@@ -90,6 +92,16 @@ pub struct PredictOptions {
 pub enum PolicyTrace {
     Steps { steps: Vec<Trace> },
     Single(Trace),
+}
+
+impl PolicyTrace {
+    /// Each forward of the answer: one, or one per decoding step.
+    pub fn forwards(&self) -> Vec<&Trace> {
+        match self {
+            PolicyTrace::Single(t) => vec![t],
+            PolicyTrace::Steps { steps } => steps.iter().collect(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq)]

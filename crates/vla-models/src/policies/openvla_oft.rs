@@ -11,7 +11,7 @@ use serde::Deserialize;
 use uaor::{Controller, SampleRequest};
 
 use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction};
-use crate::checkpoint::{find_oft_head, load_state_dict, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, Weights};
+use crate::checkpoint::{find_oft_head, load_state_dict, load_tokenizer, token_id, DatasetStatistics, NormStats, Tokenizer, WeightUse, Weights};
 use crate::decoder::{pad_batch, AttentionMask, Decoder, DecoderConfig, DecoderInput, LmHead, Uaor, UaorSample};
 use crate::heads::MlpResNetHead;
 use crate::image::{prepare, RgbImage};
@@ -50,6 +50,9 @@ pub struct OftOptions {
     pub default_uaor: Option<uaor::Params>,
     /// LIBERO's client-side gripper convention: `g ← -sign(2g - 1)` (off: as upstream's server).
     pub libero_gripper: bool,
+    /// Load even when the checkpoint holds tensors the config does not use (a deliberately
+    /// truncated model), with a warning; off: an error naming them.
+    pub allow_unused_weights: bool,
 }
 
 impl Default for OftOptions {
@@ -64,6 +67,7 @@ impl Default for OftOptions {
             chunk: None,
             default_uaor: None,
             libero_gripper: false,
+            allow_unused_weights: false,
         }
     }
 }
@@ -146,17 +150,22 @@ impl OpenVlaOft {
             return Err(Error::Config(format!("{}: model_type `{}` is not `openvla`", dir.display(), cfg.model_type)));
         }
         let (dtype, dev) = (opts.dtype, opts.device.clone());
-        let vb = Weights::open(dir)?.var_builder(dtype, &dev)?;
+        let (vb, used) = Weights::open(dir)?.logged_var_builder(dtype, &dev);
         let vision = FusedBackbone::new(&cfg.vision, vb.pp("vision_backbone"))?;
         let projector = GeluMlp::vision(&cfg.arch_specifier, vision.embed_dim(), vb.pp("projector"))?;
         let decoder = Decoder::new(&cfg.text_config, vb.pp("language_model.model"), LmHead::Separate(vb.pp("language_model.lm_head")))?;
+        used.check(&Self::never_read(&vision), opts.allow_unused_weights)?;
         let d = cfg.text_config.hidden_size;
-        let head = MlpResNetHead::new(d, Self::head_vb(dir, "action_head", dtype, &dev)?.pp("model"))?;
+        let (hvb, head_used) = Self::head_vb(dir, "action_head", dtype, &dev)?;
+        let head = MlpResNetHead::new(d, hvb.pp("model"))?;
+        head_used.check(&[], opts.allow_unused_weights)?;
         let proprio_projector = match find_oft_head(dir, "proprio_projector") {
             Ok(_) => {
-                let pvb = Self::head_vb(dir, "proprio_projector", dtype, &dev)?;
+                let (pvb, proprio_used) = Self::head_vb(dir, "proprio_projector", dtype, &dev)?;
                 let in_dim = pvb.pp("fc1").get_unchecked("weight")?.dim(1)?;
-                Some(GeluMlp::new(in_dim, 2, pvb)?)
+                let projector = GeluMlp::new(in_dim, 2, pvb)?;
+                proprio_used.check(&[], opts.allow_unused_weights)?;
+                Some(projector)
             }
             Err(_) => None,
         };
@@ -181,11 +190,20 @@ impl OpenVlaOft {
         })
     }
 
-    /// A head file (`.pt` or `.safetensors`, `module.` stripped) as a var builder.
-    fn head_vb(dir: &Path, stem: &str, dtype: DType, dev: &Device) -> Result<VarBuilder<'static>> {
+    /// A head file (`.pt` or `.safetensors`, `module.` stripped) as a var builder, with the
+    /// log of what the head reads (every tensor of the file: heads have no unused parts).
+    fn head_vb(dir: &Path, stem: &str, dtype: DType, dev: &Device) -> Result<(VarBuilder<'static>, WeightUse)> {
         let file = find_oft_head(dir, stem)?;
         let tensors = load_state_dict(&file.path)?.into_iter().map(|(k, t)| Ok((k, crate::checkpoint::convert(t, dtype)?))).collect::<Result<_>>()?;
-        Ok(VarBuilder::from_tensors(tensors, dtype, dev))
+        Ok(WeightUse::logged_tensors(tensors, &file.path, dtype, dev))
+    }
+
+    /// The official layout's tensors that inference never reads (strict weights): the ViTs'
+    /// parts behind Prismatic's read-out and the LLM's rotary buffers.
+    fn never_read(vision: &FusedBackbone) -> Vec<String> {
+        let mut names = vision.never_read(["vision_backbone.featurizer", "vision_backbone.fused_featurizer"]);
+        names.extend(Decoder::never_read("language_model.model"));
+        names
     }
 
     fn make_info(

@@ -23,9 +23,11 @@ use serde::Deserialize;
 use uaor::{Controller, Params, SampleRequest, Trace};
 
 use super::{Observation, Policy, PolicyInfo, PolicyTrace, PredictOptions, Prediction, SamplingInfo};
-use crate::checkpoint::{load_openpi_norm_stats, load_tokenizer, openpi_norm_stats_path, token_id, NormStats, Tokenizer, Weights};
+use crate::checkpoint::{load_openpi_norm_stats, load_tokenizer, openpi_norm_stats_path, token_id, NormStats, Tokenizer, WeightUse, Weights};
+use crate::chunking::GuideRequest;
 use crate::decoder::{AttentionMask, Decoder, DecoderConfig, DecoderInput, KvCache, LmHead, Uaor, UaorSample};
 use crate::heads::flow_matching::{FlowMatchingConfig, FlowMatchingExpert, Prefix};
+use crate::heads::rtc::{PlainExpert, PlainPrefix, RtcGuide};
 use crate::image::resize_with_pad;
 use crate::nn::linear;
 use crate::rng::{random_seed, Rng};
@@ -177,11 +179,13 @@ pub struct Pi0Options {
     /// `tokenizer.json` when the checkpoint directory has none.
     pub tokenizer: Option<PathBuf>,
     pub default_uaor: Option<Params>,
+    /// Load even when the checkpoint holds tensors the config does not use, with a warning.
+    pub allow_unused_weights: bool,
 }
 
 impl Default for Pi0Options {
     fn default() -> Self {
-        Self { dtype: DType::BF16, device: Device::Cpu, asset_id: None, tokenizer: None, default_uaor: None }
+        Self { dtype: DType::BF16, device: Device::Cpu, asset_id: None, tokenizer: None, default_uaor: None, allow_unused_weights: false }
     }
 }
 
@@ -217,6 +221,24 @@ pub struct Pi0 {
     action_stats: NormStats,
     opts: Pi0Options,
     info: PolicyInfo,
+    rtc: RtcExpert,
+}
+
+/// RTC's plain-op copy of the action expert, read from the checkpoint at the first guided
+/// request: it doubles the expert's memory, so a model that never guides never pays for it.
+struct RtcExpert {
+    cfg: DecoderConfig,
+    fm: FlowMatchingConfig,
+    expert_vb: VarBuilder<'static>,
+    heads_vb: VarBuilder<'static>,
+    plain: std::sync::OnceLock<std::result::Result<PlainExpert, String>>,
+}
+
+impl RtcExpert {
+    fn get(&self) -> Result<&PlainExpert> {
+        let loaded = self.plain.get_or_init(|| PlainExpert::load(&self.cfg, self.fm, &self.expert_vb, &self.heads_vb, DType::F32).map_err(|e| e.to_string()));
+        loaded.as_ref().map_err(|e| Error::Config(format!("the RTC expert could not be read: {e}")))
+    }
 }
 
 /// The names' root: openpi's converter (none) or LeRobot's `model.`, whichever the file has.
@@ -234,21 +256,38 @@ fn layout_prefix(weights: &Weights) -> Result<&'static str> {
 }
 
 /// The checkpoint's tensors, with the tied LM matrix readable as `embed_tokens.weight` even
-/// when only `lm_head.weight` was stored (the converter keeps one of the two).
-fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<(VarBuilder<'static>, &'static str)> {
+/// when only `lm_head.weight` was stored (the converter keeps one of the two), and the log of
+/// what the model reads.
+fn open_weights(dir: &Path, dtype: DType, dev: &Device) -> Result<(VarBuilder<'static>, WeightUse, &'static str)> {
     let weights = Weights::open(dir)?;
     let p = layout_prefix(&weights)?;
     let embed = format!("{p}{ROOT}.paligemma.model.language_model.embed_tokens.weight");
     let head = format!("{p}{ROOT}.paligemma.lm_head.weight");
-    let vb = weights.var_builder(dtype, dev)?;
+    let (vb, used) = weights.logged_var_builder(dtype, dev);
     if weights.contains(&embed) {
-        return Ok((vb, p));
+        return Ok((vb, used, p));
     }
     if !weights.contains(&head) {
         let shape = weights.shape(&head).map(<[usize]>::to_vec).unwrap_or_default();
         return Err(Error::MissingTensor { name: format!("{embed}` or `{head}"), expected: shape });
     }
-    Ok((vb.rename_f(move |name: &str| if name == embed { head.clone() } else { name.to_string() }), p))
+    Ok((vb.rename_f(move |name: &str| if name == embed { head.clone() } else { name.to_string() }), used, p))
+}
+
+/// The official layouts' tensors that inference never reads (strict weights), under layout
+/// prefix `p`: the tower's unused pooling head, both towers' rotary buffers, the expert's
+/// `lm_head` (its outputs go to `action_out_proj`, never to the vocabulary), the second copy of
+/// the tied LM matrix when both `lm_head` and `embed_tokens` were saved, and LeRobot's
+/// normalization buffers at the root (statistics come from `norm_stats.json`).
+fn never_read(vision: &SiglipHf, p: &str) -> Vec<String> {
+    let mut names = vision.never_read(&format!("{p}{ROOT}.paligemma.model.vision_tower.vision_model"));
+    names.extend(Decoder::never_read(&format!("{p}{ROOT}.paligemma.model.language_model")));
+    names.extend(Decoder::never_read(&format!("{p}{ROOT}.gemma_expert.model")));
+    names.extend([format!("{p}{ROOT}.gemma_expert.lm_head.weight"), format!("{p}{ROOT}.paligemma.lm_head.weight")]);
+    if p == LEROBOT_PREFIX {
+        names.extend(["normalize_inputs.*", "normalize_targets.*", "unnormalize_outputs.*"].map(String::from));
+    }
+    names
 }
 
 fn invalid(i: usize, field: &str, message: String) -> Error {
@@ -265,7 +304,7 @@ impl Pi0 {
 
     fn load_in(dir: &Path, opts: Pi0Options) -> Result<Self> {
         let cfg = Pi0Config::load(dir)?;
-        let (vb, p) = open_weights(dir, opts.dtype, &opts.device)?;
+        let (vb, used, p) = open_weights(dir, opts.dtype, &opts.device)?;
         let pg = vb.pp(format!("{p}{ROOT}.paligemma.model"));
         let vcfg = cfg.vision_config.clone().unwrap_or_else(so400m_224);
         let vision = SiglipHf::with_post_layernorm(&vcfg, pg.pp("vision_tower.vision_model"))?;
@@ -276,7 +315,10 @@ impl Pi0 {
         Self::check_towers(&lm_cfg, &ex_cfg)?;
         let fm = FlowMatchingConfig { action_dim: cfg.action_dim, horizon: cfg.action_horizon };
         let heads = if p.is_empty() { vb.clone() } else { vb.pp(p.trim_end_matches('.')) };
-        let expert = FlowMatchingExpert::new(&ex_cfg, fm, vb.pp(format!("{p}{ROOT}.gemma_expert.model")), heads)?;
+        let expert_vb = vb.pp(format!("{p}{ROOT}.gemma_expert.model"));
+        let rtc = RtcExpert { cfg: ex_cfg.clone(), fm, expert_vb: expert_vb.clone(), heads_vb: heads.clone(), plain: std::sync::OnceLock::new() };
+        let expert = FlowMatchingExpert::new(&ex_cfg, fm, expert_vb, heads)?;
+        used.check(&never_read(&vision, p), opts.allow_unused_weights)?;
         let asset = opts.asset_id.clone().or_else(|| cfg.asset_id.clone());
         let stats = load_openpi_norm_stats(openpi_norm_stats_path(dir, asset.as_deref())?)?;
         let state_stats = stats.proprio()?.clone();
@@ -306,6 +348,7 @@ impl Pi0 {
             action_stats,
             opts,
             info,
+            rtc,
         })
     }
 
@@ -515,10 +558,13 @@ impl Pi0 {
         let (h, a) = (self.info.horizon, self.expert.config().action_dim);
         let dev = &self.opts.device;
         let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
-        for (i, (_, o)) in batch.iter().enumerate() {
-            groups.entry(o.steps.unwrap_or(self.num_steps)).or_default().push(i);
-        }
         let mut out: Vec<Option<Tensor>> = vec![None; batch.len()];
+        for (i, (obs, o)) in batch.iter().enumerate() {
+            match &o.rtc {
+                Some(g) => out[i] = Some(self.sample_guided(prefix, i, obs, o, g)?),
+                None => groups.entry(o.steps.unwrap_or(self.num_steps)).or_default().push(i),
+            }
+        }
         for (&steps, idx) in &groups {
             let sel = Tensor::new(idx.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), dev)?;
             let cache = if idx.len() == batch.len() { prefix.cache.clone() } else { prefix.cache.select(&sel)? };
@@ -539,6 +585,42 @@ impl Pi0 {
         }
         let rows = out.into_iter().map(|r| r.ok_or_else(|| Error::Config("a sample was not sampled".into()))).collect::<Result<Vec<_>>>()?;
         Ok(Tensor::stack(&rows, 0)?)
+    }
+
+    /// One sample's RTC-guided integration (plain-op expert, autograd VJP each step).
+    fn sample_guided(&self, prefix: &PrefixOut, i: usize, obs: &Observation, o: &PredictOptions, g: &GuideRequest) -> Result<Tensor> {
+        let (h, a) = (self.info.horizon, self.expert.config().action_dim);
+        let dev = &self.opts.device;
+        let kv = (0..prefix.cache.num_layers())
+            .map(|l| {
+                let (k, v) = prefix.cache.get(l).ok_or_else(|| Error::Config(format!("no cached prefix for layer {l}")))?;
+                Ok((k.get(i)?, v.get(i)?))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let plain_prefix = PlainPrefix { kv, valid: prefix.valid[i].clone() };
+        let state = Tensor::from_vec(self.normalize_state(obs.proprio.as_deref().unwrap_or(&[]))?, a, dev)?;
+        let noise = Tensor::from_vec(self.initial_noise(o), (h, a), dev)?;
+        let guide = self.guide(g)?;
+        let x = self.rtc.get()?.sample_guided(&plain_prefix, &state, &noise, o.steps.unwrap_or(self.num_steps), &guide)?;
+        Ok(x.to_dtype(DType::F32)?)
+    }
+
+    /// The committed actions normalized as the expert sees them: `(a − mean) / (std + 1e-6)`.
+    fn guide(&self, g: &GuideRequest) -> Result<RtcGuide> {
+        let (mean, std) = (self.action_stats.mean()?, self.action_stats.std()?);
+        let dims = self.output_action_dim;
+        let target = g
+            .prev
+            .iter()
+            .flat_map(|row| {
+                (0..dims).map(|d| {
+                    ((row.get(d).copied().unwrap_or(0.0) - mean.get(d).copied().unwrap_or(0.0)) / (std.get(d).copied().unwrap_or(1.0) + STD_EPS)) as f32
+                })
+            })
+            .collect();
+        let rows = g.prev.len().min(self.info.horizon);
+        let execution_horizon = g.execution_horizon.unwrap_or(rows);
+        Ok(RtcGuide { target, rows, dims, delay: g.delay, schedule: g.schedule, execution_horizon, max_guidance: g.max_guidance })
     }
 
     pub fn forward(&self, batch: &[(Observation, PredictOptions)]) -> Result<Pi0Forward> {

@@ -8,7 +8,7 @@ use candle_core::{Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, VarBuilder};
 use serde::Deserialize;
 
-use crate::checkpoint::get_checked;
+use crate::checkpoint::{get_checked, missing_layer};
 use crate::nn::{layer_norm, linear};
 use crate::{Error, Result};
 
@@ -172,7 +172,10 @@ impl SiglipHf {
         let conv_cfg = Conv2dConfig { stride: p, ..Default::default() };
         let patch = Conv2d::new(get_checked(&pe, &[d, 3, p, p], "weight")?, Some(get_checked(&pe, &[d], "bias")?), conv_cfg);
         let pos = get_checked(&e.pp("position_embedding"), &[cfg.num_patches(), d], "weight")?;
-        let layers = (0..num_layers).map(|i| EncoderLayer::new(cfg, vb.pp(format!("encoder.layers.{i}")))).collect::<Result<_>>()?;
+        let list = vb.pp("encoder.layers");
+        let layers = (0..num_layers)
+            .map(|i| EncoderLayer::new(cfg, list.pp(i)).map_err(|e| missing_layer(e, &list, i, cfg.num_hidden_layers)))
+            .collect::<Result<_>>()?;
         Ok(Self { cfg: cfg.clone(), patch, pos, layers, post_layernorm: None })
     }
 
@@ -182,6 +185,17 @@ impl SiglipHf {
 
     pub fn num_layers(&self) -> usize {
         self.layers.len()
+    }
+
+    /// What an HF checkpoint of this tower at `prefix` (its `vision_model`) may hold that the
+    /// model never reads (strict weights): the layers after the loaded ones and
+    /// `post_layernorm` when not loaded (LLaVA reads the second-to-last layer's output), and
+    /// the MAP pooling `head` (`vision_use_head`), whose pooled vector neither LLaVA nor
+    /// PaliGemma uses.
+    pub fn never_read(&self, prefix: &str) -> Vec<String> {
+        let later = (self.layers.len()..self.cfg.num_hidden_layers).map(|i| format!("{prefix}.encoder.layers.{i}.*"));
+        let norm = self.post_layernorm.is_none().then(|| format!("{prefix}.post_layernorm.*"));
+        later.chain(norm).chain([format!("{prefix}.head.*")]).collect()
     }
 
     /// `[B, 3, S, S]` → the last loaded layer's output `[B, num_patches, hidden]` (post-normed

@@ -113,7 +113,8 @@ function modelCard(m) {
   const head = `<div class="model-head"><span class="name">${esc(m.name)}</span><span class="pill">${esc(m.state)}</span>`
     + (info.family ? `<span class="pill">${esc(info.family)} · ${n} layers</span>` : "")
     + (u.enabled ? `<span class="pill uaor">γ = ${u.gamma} · α = ${u.alpha} · ${esc(u.trigger)}</span>` : `<span class="pill uaor">UaOR off</span>`)
-    + `<span class="pill">${m.samples} traced</span></div>`;
+    + `<span class="pill">${m.samples} traced</span>`
+    + alertPill(m.alerts) + `</div>`;
   if (m.state !== "ready") return `<div class="card model-card" data-model="${esc(m.name)}">${head}</div>`;
   const rates = Array.from({ length: n }, (_, l) => (m.samples ? (m.injections[l] || 0) / m.samples : 0));
   const lat = m.latency;
@@ -123,7 +124,20 @@ function modelCard(m) {
     + `<div><h3>Action Entropy per layer (last ${m.recent.length} forwards; filled: triggered)</h3>${entropyChart(m.recent, gamma, n, "entropy")}</div>`
     + `<div><h3>Injection rate per layer</h3>${barChart(rates, rates.map((_, l) => String(l)), "trigger-rate", 1, (v) => (v * 100).toFixed(0) + "%")}</div>`
     + `<div><h3>Latency (${lat.count} requests)</h3>${barChart(lat.counts, latLabels, "latency", 0, (v) => String(Math.round(v)))}</div>`
-    + `</div></div>`;
+    + `</div>${alertList(m.alerts)}</div>`;
+}
+
+// Answers whose mean Action Entropy passed the model's `uncertainty.alert`.
+function alertPill(a) {
+  if (!a || a.threshold == null) return `<span class="pill">no alert threshold</span>`;
+  const cls = a.count ? "pill alert" : "pill";
+  return `<span class="${cls}" title="answers with mean entropy above ${a.threshold}">${a.count} alerts (&gt; ${a.threshold})</span>`;
+}
+
+function alertList(a) {
+  if (!a || !a.recent || !a.recent.length) return "";
+  const rows = a.recent.slice().reverse().map((x) => `<li>${esc(new Date(x.at_ms).toLocaleTimeString())}: mean entropy ${x.mean_entropy.toFixed(3)} (max ${x.max_entropy.toFixed(3)}) &gt; ${x.threshold}</li>`);
+  return `<div class="alerts"><h3>Recent alerts: needs attention</h3><ul>${rows.join("")}</ul></div>`;
 }
 
 function renderModels() {

@@ -12,6 +12,7 @@ use axum::{Json, Router};
 use serde_json::{json, Value};
 
 use crate::engine::service::App;
+use crate::engine::uncertainty::short;
 use crate::engine::ModelState;
 
 const INDEX_HTML: &str = include_str!("../../assets/dashboard/index.html");
@@ -39,6 +40,7 @@ fn model_json(app: &App, name: &str, state: &ModelState) -> Value {
         "recent": app.metrics.recent.of(name),
         "samples": usage.samples,
         "injections": usage.injections,
+        "alerts": {"count": usage.alerts, "recent": usage.recent_alerts},
         "latency": {"bounds_s": usage.latency_bounds, "counts": usage.latency_counts, "count": usage.latency_count, "sum_s": usage.latency_sum},
     });
     match state {
@@ -49,14 +51,10 @@ fn model_json(app: &App, name: &str, state: &ModelState) -> Value {
                 json!({"enabled": false}),
                 |p| json!({"enabled": true, "gamma": short(p.gamma), "alpha": short(p.alpha), "trigger": p.trigger, "window": p.window_for(info.num_layers)}),
             );
+            v["alerts"]["threshold"] = json!(app.engine.get(Some(name)).ok().and_then(|m| m.alert).map(short));
         }
         ModelState::Loading { stage } => v["state"] = json!(format!("loading ({stage})")),
         ModelState::Failed(msg) => v["state"] = json!(format!("failed: {msg}")),
     }
     v
-}
-
-/// An f32 as its shortest decimal (0.8, not 0.800000011920929).
-fn short(v: f32) -> f64 {
-    v.to_string().parse().unwrap_or(v as f64)
 }

@@ -12,10 +12,14 @@ use vla_models::ensemble::AdaptiveEnsembler;
 
 use crate::config::EnsembleConfig;
 use crate::engine::service::{Answer, App};
+use crate::engine::timeline::{Placement, Timeline};
+use crate::engine::uncertainty::Certainty;
 use crate::engine::ModelState;
 use crate::error::{ServeError, ServeResult};
+use crate::request::chunking::{CrossfadeOverrides, RtcOverrides, TimelineInput};
 use crate::request::overrides::{MemoryOverride, TriggerName, UaorOverrides};
 use crate::request::{ImageFormat, ImageInput, RequestInput};
+use vla_models::chunking::Schedule;
 
 pub mod pb {
     tonic::include_proto!("vla.v1");
@@ -225,8 +229,59 @@ fn image(im: pb::Image, i: usize) -> ServeResult<ImageInput> {
     }
 }
 
-/// A wire observation as the shared request input, and the model it names.
-pub fn observation(o: pb::Observation) -> ServeResult<(String, RequestInput)> {
+fn schedule(v: i32, field: &str) -> ServeResult<Option<Schedule>> {
+    Ok(match enum_value(v, field)? {
+        pb::Schedule::Unspecified => None,
+        pb::Schedule::Zeros => Some(Schedule::Zeros),
+        pb::Schedule::Ones => Some(Schedule::Ones),
+        pb::Schedule::Linear => Some(Schedule::Linear),
+        pb::Schedule::Exp => Some(Schedule::Exp),
+    })
+}
+
+/// The timeline knobs of a wire observation; `prev_actions` come row-major.
+fn timeline(o: &pb::Observation, action_dim: Option<usize>) -> ServeResult<TimelineInput> {
+    let crossfade = o.crossfade.as_ref().map(|c| -> ServeResult<_> {
+        Ok(CrossfadeOverrides { schedule: schedule(c.schedule, "crossfade.schedule")?, execution_horizon: c.execution_horizon.map(|s| s as usize) })
+    });
+    let rtc = o.rtc.as_ref().map(|r| -> ServeResult<_> {
+        Ok(RtcOverrides {
+            enabled: r.enabled,
+            schedule: schedule(r.schedule, "rtc.schedule")?,
+            max_guidance: r.max_guidance,
+            execution_horizon: r.execution_horizon.map(|s| s as usize),
+        })
+    });
+    let given = o.has_prev_actions || !o.prev_actions.is_empty();
+    let prev_actions = given.then(|| rows(&o.prev_actions, action_dim)).transpose()?;
+    Ok(TimelineInput {
+        timestep: Some(o.timestep),
+        delay_steps: o.delay_steps,
+        control_hz: o.control_hz,
+        prev_actions,
+        crossfade: crossfade.transpose()?,
+        rtc: rtc.transpose()?,
+    })
+}
+
+/// Row-major values as rows of the model's action width.
+fn rows(flat: &[f64], action_dim: Option<usize>) -> ServeResult<Vec<Vec<f64>>> {
+    let width = action_dim.ok_or_else(|| ServeError::invalid("prev_actions", "the model's action dim is not known yet"))?;
+    if !flat.len().is_multiple_of(width) {
+        return Err(ServeError::invalid("prev_actions", format!("{} values is not a whole number of rows of {width} (the action dim)", flat.len())));
+    }
+    Ok(flat.chunks(width).map(<[f64]>::to_vec).collect())
+}
+
+/// The action width of the model a frame names, once it is ready.
+fn action_dim(app: &App, model: &str) -> Option<usize> {
+    app.engine.get(Some(model)).ok()?.info().ok().map(|i| i.action_dim)
+}
+
+/// A wire observation as the shared request input, and the model it names. `action_dim`
+/// (the model's) shapes `prev_actions`.
+pub fn observation(o: pb::Observation, action_dim: Option<usize>) -> ServeResult<(String, RequestInput)> {
+    let timeline = timeline(&o, action_dim)?;
     let images = o.images.into_iter().enumerate().map(|(i, im)| image(im, i)).collect::<ServeResult<Vec<_>>>()?;
     let input = RequestInput {
         instruction: o.instruction,
@@ -239,6 +294,7 @@ pub fn observation(o: pb::Observation) -> ServeResult<(String, RequestInput)> {
         noise: o.noise,
         steps: o.steps,
         guidance: o.guidance,
+        timeline,
     };
     Ok((o.model, input))
 }
@@ -274,6 +330,33 @@ pub fn chunk(a: &Answer, timestep: u64, timestamp: f64) -> pb::ActionChunk {
         clipped: a.clipped as u32,
         ensembled_action: vec![],
         error: None,
+        uncertainty: Some(uncertainty(&a.certainty)),
+        needs_attention: a.certainty.needs_attention,
+        timeline: Some(placement(&a.placement)),
+    }
+}
+
+fn placement(p: &Placement) -> pb::ChunkTimeline {
+    pb::ChunkTimeline {
+        start_timestep: p.start_timestep,
+        delay_steps: p.delay_steps as u32,
+        delay_estimated: p.delay_estimated,
+        frozen_steps: p.frozen_steps as u32,
+        blended_steps: p.blended_steps as u32,
+        join: p.join.into(),
+    }
+}
+
+fn uncertainty(c: &Certainty) -> pb::Uncertainty {
+    let s = c.summary;
+    pb::Uncertainty {
+        computed: s.is_some(),
+        mean_entropy: s.map(|s| s.mean_entropy),
+        max_entropy: s.map(|s| s.max_entropy),
+        deciding_layers: s.map_or(0, |s| s.deciding_layers as u32),
+        injected_layers: s.map_or(0, |s| s.injected_layers as u32),
+        reason: c.reason().into(),
+        alert: c.alert,
     }
 }
 
@@ -345,7 +428,8 @@ impl PolicyService for GrpcService {
         let timeout = client_timeout(&req);
         let obs = req.into_inner().observation.ok_or_else(|| ServeError::invalid("observation", "required"))?;
         let (timestep, timestamp) = (obs.timestep, obs.timestamp);
-        let (model, input) = observation(obs)?;
+        let width = action_dim(&self.app, &obs.model);
+        let (model, input) = observation(obs, width)?;
         let answer = self.app.predict(Some(&model), input, timeout, "grpc").await?;
         Ok(Response::new(pb::PredictResponse { chunk: Some(chunk(&answer, timestep, timestamp)) }))
     }
@@ -357,14 +441,14 @@ impl PolicyService for GrpcService {
         let app = self.app.clone();
         // In order, one at a time: a control loop waits for each chunk before the next frame.
         let out = async_stream(move |tx| async move {
-            let mut ensemble = SessionEnsemble::default();
+            let mut state = SessionState::default();
             while let Some(next) = inbound.next().await {
                 // A frame that fails is answered in the stream; only a broken stream ends it.
                 let reply = match next {
                     // A client that hangs up mid-frame drops the frame's job: the engine skips
                     // a job nobody awaits.
                     Ok(obs) => tokio::select! {
-                        c = session_frame(&app, obs, &mut ensemble) => Ok(c),
+                        c = session_frame(&app, obs, &mut state) => Ok(c),
                         _ = tx.closed() => break,
                     },
                     Err(status) => Err(status),
@@ -391,9 +475,9 @@ impl PolicyService for GrpcService {
 }
 
 /// One frame of a session: its chunk, or a chunk carrying the frame's error.
-async fn session_frame(app: &App, obs: pb::Observation, ensemble: &mut SessionEnsemble) -> pb::ActionChunk {
+async fn session_frame(app: &App, obs: pb::Observation, state: &mut SessionState) -> pb::ActionChunk {
     let (timestep, timestamp, model) = (obs.timestep, obs.timestamp, obs.model.clone());
-    match session_step(app, obs, ensemble).await {
+    match session_step(app, obs, state).await {
         Ok(c) => c,
         Err(e) => {
             tracing::debug!(model = %model, timestep, code = e.code.as_str(), error = %e, "session frame failed");
@@ -408,15 +492,24 @@ fn frame_error(e: &ServeError) -> pb::FrameError {
 
 /// The stream's `grpc-timeout` bounds the whole session, so each frame gets the configured
 /// default deadline.
-async fn session_step(app: &App, obs: pb::Observation, ensemble: &mut SessionEnsemble) -> ServeResult<pb::ActionChunk> {
+async fn session_step(app: &App, obs: pb::Observation, state: &mut SessionState) -> ServeResult<pb::ActionChunk> {
     let (timestep, timestamp) = (obs.timestep, obs.timestamp);
-    let (model, input) = observation(obs)?;
-    let answer = app.predict(Some(&model), input, None, "grpc_session").await?;
+    let width = action_dim(app, &obs.model);
+    let (model, input) = observation(obs, width)?;
+    let answer = app.predict_stream(Some(&model), input, None, "grpc_session", &mut state.timeline).await?;
     let mut c = chunk(&answer, timestep, timestamp);
     if let Some(cfg) = app.engine.get(Some(&answer.model))?.ensemble {
-        c.ensembled_action = ensemble.push(&answer.model, cfg, timestep, answer.prediction.actions.clone())?;
+        c.ensembled_action = state.ensemble.push(&answer.model, cfg, timestep, answer.prediction.actions.clone())?;
     }
     Ok(c)
+}
+
+/// What a session remembers between frames.
+#[derive(Default)]
+struct SessionState {
+    ensemble: SessionEnsemble,
+    /// The last chunk sent and its start step, for joining the next.
+    timeline: Timeline,
 }
 
 /// A session's adaptive ensemble: the recent chunks of the model it last served.
@@ -489,7 +582,7 @@ mod tests {
             steps: Some(3),
             ..Default::default()
         };
-        let (model, back) = observation(wire_observation("m".into(), &input))?;
+        let (model, back) = observation(wire_observation("m".into(), &input), Some(2))?;
         assert_eq!((model.as_str(), back.instruction, back.proprio, back.seed, back.steps), ("m", input.instruction, input.proprio, input.seed, input.steps));
         assert!(matches!(
             &back.images[..],

@@ -20,7 +20,9 @@ use rmpv::Value;
 use tokio::sync::watch;
 
 use crate::engine::service::{Answer, App};
+use crate::engine::timeline::Timeline;
 use crate::error::{Code, ServeError, ServeResult};
+use crate::request::chunking::TimelineInput;
 use crate::request::{ImageInput, RequestInput};
 
 /// The endpoint's state: the app and the model it answers for.
@@ -54,6 +56,8 @@ async fn session(mut ws: Ws, mut socket: WebSocket) {
         return;
     }
     let mut prev_total_ms: Option<f64> = None;
+    // The connection's action timeline: its last chunk, for joining the next.
+    let mut timeline = Timeline::default();
     loop {
         let msg = tokio::select! {
             m = socket.recv() => m,
@@ -61,7 +65,7 @@ async fn session(mut ws: Ws, mut socket: WebSocket) {
         };
         let start = Instant::now();
         let reply = match msg {
-            Some(Ok(Message::Binary(bytes))) => infer(&ws, &bytes, prev_total_ms).await,
+            Some(Ok(Message::Binary(bytes))) => infer(&ws, &bytes, prev_total_ms, &mut timeline).await,
             Some(Ok(Message::Text(_))) => Err(ServeError::invalid("body", "expected a binary msgpack frame")),
             Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
             Some(Err(e)) => return refuse_frame(&mut socket, &e, ws.app.limits.max_request_bytes).await,
@@ -128,7 +132,7 @@ fn metadata(ws: &Ws) -> Value {
     Value::Map(m)
 }
 
-async fn infer(ws: &Ws, bytes: &[u8], prev_total_ms: Option<f64>) -> ServeResult<Vec<u8>> {
+async fn infer(ws: &Ws, bytes: &[u8], prev_total_ms: Option<f64>, timeline: &mut Timeline) -> ServeResult<Vec<u8>> {
     let mut rest = bytes;
     let obs = rmpv::decode::read_value(&mut rest).map_err(|e| ServeError::invalid("body", format!("not msgpack: {e}")))?;
     if !rest.is_empty() {
@@ -136,7 +140,7 @@ async fn infer(ws: &Ws, bytes: &[u8], prev_total_ms: Option<f64>) -> ServeResult
     }
     let (input, keys) = observation(&obs)?;
     let t = Instant::now();
-    let answer = ws.app.predict(ws.model.as_deref(), input, None, "openpi").await.map_err(|e| keys.rename(e))?;
+    let answer = ws.app.predict_stream(ws.model.as_deref(), input, None, "openpi", timeline).await.map_err(|e| keys.rename(e))?;
     Ok(pack(&response(&answer, t.elapsed().as_secs_f64() * 1e3, prev_total_ms)))
 }
 
@@ -151,7 +155,23 @@ fn response(a: &Answer, server_ms: f64, prev_total_ms: Option<f64>) -> Value {
         (key("actions"), ndarray_f64(&flat, &[rows, a.info.action_dim])),
         (key("policy_timing"), Value::Map(vec![(key("infer_ms"), Value::F64(a.timing.model_ms))])),
         (key("server_timing"), Value::Map(server)),
+        (key("uncertainty"), msgpack(&a.certainty.json())),
+        (key("needs_attention"), Value::Boolean(a.certainty.needs_attention)),
+        (key("timeline"), msgpack(&a.placement.json())),
     ])
+}
+
+/// A JSON value as msgpack (string keys), for the answers REST also gives.
+fn msgpack(v: &serde_json::Value) -> Value {
+    use serde_json::Value as J;
+    match v {
+        J::Null => Value::Nil,
+        J::Bool(b) => Value::Boolean(*b),
+        J::Number(n) => n.as_u64().map(Value::from).or_else(|| n.as_i64().map(Value::from)).unwrap_or_else(|| Value::F64(n.as_f64().unwrap_or(f64::NAN))),
+        J::String(s) => Value::from(s.as_str()),
+        J::Array(a) => Value::Array(a.iter().map(msgpack).collect()),
+        J::Object(o) => Value::Map(o.iter().map(|(k, v)| (key(k), msgpack(v))).collect()),
+    }
 }
 
 fn pack(v: &Value) -> Vec<u8> {
@@ -241,7 +261,17 @@ fn observation(obs: &Value) -> ServeResult<(RequestInput, Keys)> {
     };
     let noise = lookup(map, "noise").map(|v| floats(v, "noise")).transpose()?.unwrap_or_default();
     let (proprio, state) = state(map)?;
-    Ok((RequestInput { instruction, images, proprio, seed, noise, ..Default::default() }, Keys { cameras, state }))
+    let timeline = timeline_keys(map)?;
+    Ok((RequestInput { instruction, images, proprio, seed, noise, timeline, ..Default::default() }, Keys { cameras, state }))
+}
+
+/// vla-serve's timeline keys: `timestep` (the control step the observation was captured
+/// at), `delay_steps` or `control_hz`. The connection remembers its last chunk.
+fn timeline_keys(map: &[(Value, Value)]) -> ServeResult<TimelineInput> {
+    let count = |k: &str| lookup(map, k).map(|v| v.as_u64().ok_or_else(|| ServeError::invalid(k, "must be a non-negative integer"))).transpose();
+    let control_hz = lookup(map, "control_hz").map(|v| v.as_f64().ok_or_else(|| ServeError::invalid("control_hz", "must be a number"))).transpose()?;
+    let delay_steps = count("delay_steps")?.map(|d| u32::try_from(d).unwrap_or(u32::MAX));
+    Ok(TimelineInput { timestep: count("timestep")?, delay_steps, control_hz, ..Default::default() })
 }
 
 /// `observation/state`, or DROID's joint positions followed by the gripper position; and

@@ -16,6 +16,7 @@ use crate::api::body::{base64_field, client_deadline, parse_json, read_body};
 use crate::engine::service::{Answer, App};
 use crate::engine::ModelState;
 use crate::error::{Code, ServeError, ServeResult};
+use crate::request::chunking::{CrossfadeOverrides, RtcOverrides, TimelineInput};
 use crate::request::overrides::UaorOverrides;
 use crate::request::{ImageFormat, ImageInput, RequestInput};
 
@@ -103,6 +104,15 @@ struct PredictBody {
     noise: Option<Noise>,
     steps: Option<u32>,
     guidance: Option<f32>,
+    /// The action timeline (stateless form): the observation's control step, the delay in
+    /// steps (or the control rate to estimate it), the not-yet-executed rest of the last
+    /// chunk, and how to join it.
+    timestep: Option<u64>,
+    delay_steps: Option<u32>,
+    control_hz: Option<f64>,
+    prev_actions: Option<Vec<Vec<f64>>>,
+    crossfade: Option<CrossfadeOverrides>,
+    rtc: Option<RtcOverrides>,
 }
 
 /// Initial noise as nested rows or one flat row-major list.
@@ -154,6 +164,14 @@ impl PredictBody {
             noise: self.noise.map(Noise::flatten).unwrap_or_default(),
             steps: self.steps,
             guidance: self.guidance,
+            timeline: TimelineInput {
+                timestep: self.timestep,
+                delay_steps: self.delay_steps,
+                control_hz: self.control_hz,
+                prev_actions: self.prev_actions,
+                crossfade: self.crossfade,
+                rtc: self.rtc,
+            },
         };
         Ok((self.model, input))
     }
@@ -169,6 +187,9 @@ fn answer_json(a: &Answer) -> Value {
         "timing_ms": {"queue": t.queue_ms, "preprocess": t.preprocess_ms, "model": t.model_ms, "total": t.total_ms},
         "batch_size": t.batch_size,
         "clipped": a.clipped,
+        "uncertainty": a.certainty.json(),
+        "needs_attention": a.certainty.needs_attention,
+        "timeline": a.placement.json(),
     });
     if let Some(trace) = &p.trace {
         body["trace"] = serde_json::to_value(trace).unwrap_or(Value::Null);

@@ -93,6 +93,7 @@ impl PredictArgs {
             noise: Vec::new(),
             steps: self.steps.map(u32::try_from).transpose().context("--steps")?,
             guidance: self.guidance,
+            timeline: Default::default(),
         })
     }
 }

@@ -10,6 +10,10 @@ use vla_models::policies::PolicyTrace;
 
 const LATENCY_BUCKETS: [f64; 13] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
 const BATCH_BUCKETS: [f64; 6] = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0];
+/// Normalized entropies lie in [0, 1].
+const ENTROPY_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+/// Alerts kept per model for the dashboard.
+const RECENT_ALERTS: usize = 20;
 
 #[derive(Clone, Debug)]
 struct Histogram {
@@ -58,6 +62,22 @@ struct Inner {
     dropped: BTreeMap<(String, &'static str), u64>,
     /// (model, outcome) → action values clipped, or chunks refused, by the safety gate.
     unsafe_actions: BTreeMap<(String, &'static str), u64>,
+    /// model → mean Action Entropy per answer that had one.
+    entropy: BTreeMap<String, Histogram>,
+    /// model → answers whose mean entropy passed `uncertainty.alert`.
+    alerts: BTreeMap<String, u64>,
+    /// model → the last alerts, newest last.
+    recent_alerts: BTreeMap<String, std::collections::VecDeque<Alert>>,
+}
+
+/// One answer that asked for attention, for the dashboard.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Alert {
+    /// Milliseconds since the Unix epoch.
+    pub at_ms: u64,
+    pub mean_entropy: f32,
+    pub max_entropy: f32,
+    pub threshold: f32,
 }
 
 #[derive(Default)]
@@ -77,6 +97,9 @@ pub struct Usage {
     pub latency_counts: Vec<u64>,
     pub latency_count: u64,
     pub latency_sum: f64,
+    /// Answers over the alert threshold, and the last few.
+    pub alerts: u64,
+    pub recent_alerts: Vec<Alert>,
 }
 
 fn escape(v: &str) -> String {
@@ -120,16 +143,29 @@ impl Metrics {
     }
 
     pub fn trace(&self, model: &str, trace: &PolicyTrace) {
-        let layers: Vec<_> = match trace {
-            PolicyTrace::Single(t) => t.layers.iter().collect(),
-            PolicyTrace::Steps { steps } => steps.iter().flat_map(|s| &s.layers).collect(),
-        };
+        let layers: Vec<_> = trace.forwards().into_iter().flat_map(|t| &t.layers).collect();
         self.recent.push(model, trace);
         let mut m = self.lock();
         *m.uaor_samples.entry(model.into()).or_default() += 1;
         for l in layers.into_iter().filter(|l| l.injected) {
             *m.injections.entry((model.into(), l.layer)).or_default() += 1;
         }
+    }
+
+    /// One answer's uncertainty: its mean entropy, and the alert if it asked for attention.
+    pub fn uncertainty(&self, model: &str, c: &crate::engine::uncertainty::Certainty) {
+        let Some(s) = c.summary else { return };
+        let mut m = self.lock();
+        m.entropy.entry(model.into()).or_insert_with(|| Histogram::new(&ENTROPY_BUCKETS)).observe(s.mean_entropy as f64);
+        let (true, Some(threshold)) = (c.needs_attention, c.alert) else { return };
+        *m.alerts.entry(model.into()).or_default() += 1;
+        let at_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+        let q = m.recent_alerts.entry(model.into()).or_default();
+        q.push_back(Alert { at_ms, mean_entropy: s.mean_entropy, max_entropy: s.max_entropy, threshold });
+        if q.len() > RECENT_ALERTS {
+            q.pop_front();
+        }
+        tracing::info!(model, mean_entropy = s.mean_entropy, threshold, "uncertainty alert: the answer needs attention");
     }
 
     /// `model`'s counters; total request latency.
@@ -150,6 +186,8 @@ impl Metrics {
             latency_counts,
             latency_count: h.count,
             latency_sum: h.sum,
+            alerts: m.alerts.get(model).copied().unwrap_or(0),
+            recent_alerts: m.recent_alerts.get(model).map(|q| q.iter().cloned().collect()).unwrap_or_default(),
         }
     }
 
@@ -191,6 +229,14 @@ impl Metrics {
         for ((model, layer), n) in &m.injections {
             let _ = writeln!(out, "vla_uaor_injections_total{{model=\"{}\",layer=\"{layer}\"}} {n}", escape(model));
         }
+        out.push_str("# HELP vla_uncertainty_mean_entropy Mean Action Entropy of each answer that had one.\n# TYPE vla_uncertainty_mean_entropy histogram\n");
+        for (model, h) in &m.entropy {
+            h.render(&mut out, "vla_uncertainty_mean_entropy", &format!("model=\"{}\"", escape(model)));
+        }
+        out.push_str("# HELP vla_uncertainty_alerts_total Answers whose mean entropy passed the model's uncertainty.alert.\n# TYPE vla_uncertainty_alerts_total counter\n");
+        for (model, n) in &m.alerts {
+            let _ = writeln!(out, "vla_uncertainty_alerts_total{{model=\"{}\"}} {n}", escape(model));
+        }
         out.push_str("# HELP vla_model_ready Whether the model has loaded.\n# TYPE vla_model_ready gauge\n");
         for (model, r) in ready {
             let _ = writeln!(out, "vla_model_ready{{model=\"{}\"}} {}", escape(model), u8::from(*r));
@@ -215,5 +261,22 @@ mod tests {
         assert!(text.contains("vla_batch_size_bucket{model=\"demo\",le=\"2\"} 1"));
         assert!(text.contains("vla_latency_seconds_count{model=\"demo\",stage=\"queue\"} 2"));
         assert!(text.contains("vla_model_ready{model=\"demo\"} 1"));
+    }
+
+    #[test]
+    fn counts_entropies_and_alerts() {
+        use crate::engine::uncertainty::Certainty;
+        let m = Metrics::default();
+        let summary = |u: f32| Some(uaor::Uncertainty { mean_entropy: u, max_entropy: u, deciding_layers: 3, injected_layers: 0 });
+        for u in [0.3, 0.95] {
+            m.uncertainty("demo", &Certainty { summary: summary(u), uaor_on: true, alert: Some(0.9), needs_attention: u > 0.9 });
+        }
+        m.uncertainty("demo", &Certainty::default());
+        let text = m.render(&[]);
+        assert!(text.contains("vla_uncertainty_mean_entropy_count{model=\"demo\"} 2"), "{text}");
+        assert!(text.contains("vla_uncertainty_mean_entropy_bucket{model=\"demo\",le=\"0.4\"} 1"), "{text}");
+        assert!(text.contains("vla_uncertainty_alerts_total{model=\"demo\"} 1"), "{text}");
+        let u = m.usage("demo");
+        assert_eq!((u.alerts, u.recent_alerts.len()), (1, 1));
     }
 }

@@ -8,6 +8,8 @@ pub mod metrics;
 pub mod recent;
 pub mod safety;
 pub mod service;
+pub mod timeline;
+pub mod uncertainty;
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -21,6 +23,7 @@ use vla_models::policies::{Observation, Policy, PolicyInfo, PredictOptions, Pred
 
 use crate::config::{Config, Limits, ModelConfig};
 use crate::engine::metrics::Metrics;
+use crate::engine::uncertainty::Certainty;
 use crate::error::{Code, ServeError, ServeResult};
 
 /// Where a model is in its life.
@@ -56,6 +59,8 @@ pub struct Reply {
     pub batch_size: usize,
     /// Action values clamped into the declared bounds (`action_safety = "clip"`).
     pub clipped: usize,
+    /// How sure the policy was (computed from the trace UaOR records anyway).
+    pub certainty: crate::engine::uncertainty::Certainty,
 }
 
 struct Job {
@@ -76,6 +81,12 @@ pub struct ModelHandle {
     pub name: String,
     /// Sessions on this model also answer the adaptive ensemble of recent chunks.
     pub ensemble: Option<crate::config::EnsembleConfig>,
+    /// `uncertainty.alert`: the mean entropy above which answers need attention.
+    pub alert: Option<f32>,
+    /// How streams join this model's chunks (`[models.chunking]`, `[models.rtc]`).
+    pub join: crate::request::chunking::JoinDefaults,
+    /// Request latency, smoothed: streams that state no delay estimate theirs from it.
+    pub latency: crate::engine::timeline::RunningLatency,
     state: RwLock<ModelState>,
     /// The model's tokenizer once loaded: instructions are measured before they queue.
     tokenizer: std::sync::OnceLock<Option<vla_models::checkpoint::Tokenizer>>,
@@ -163,6 +174,9 @@ impl Engine {
             let handle = Arc::new(ModelHandle {
                 name: m.name.clone(),
                 ensemble: m.ensemble,
+                alert: m.uncertainty.alert,
+                join: crate::request::chunking::JoinDefaults { chunking: m.chunking, rtc: m.rtc },
+                latency: Default::default(),
                 state: RwLock::new(ModelState::Loading { stage: "queued".into() }),
                 tokenizer: std::sync::OnceLock::new(),
                 max_instruction_tokens: m.max_instruction_tokens,
@@ -241,6 +255,11 @@ impl Worker {
             self.handle.set_state(ModelState::Failed(msg));
             return;
         }
+        if let Err(msg) = crate::request::chunking::check_defaults(&self.handle.join, policy.info()) {
+            tracing::error!(model = %self.cfg.name, error = %msg, "bad chunk-joining config");
+            self.handle.set_state(ModelState::Failed(msg));
+            return;
+        }
         let _ = self.handle.tokenizer.set(policy.tokenizer().cloned());
         let mut info = policy.info().clone();
         // `/v1/models`, gRPC `ModelInfo` and the dashboard report the window requests get.
@@ -281,18 +300,23 @@ impl Worker {
         let start = Instant::now();
         let mut inputs = Vec::with_capacity(jobs.len());
         let mut waiting = Vec::with_capacity(jobs.len());
+        let num_layers = policy.info().num_layers;
         for mut j in jobs {
-            // Recorded for metrics whenever UaOR runs; stripped below if not asked for.
+            // Recorded for metrics and the answer's uncertainty whenever UaOR runs; stripped
+            // below if not asked for.
             j.opts.trace |= j.opts.uaor.is_some();
-            waiting.push((j.reply, j.want_trace, start.duration_since(j.enqueued)));
+            let uaor = j.opts.uaor.as_ref().map(|p| p.window_for(num_layers));
+            let window = uaor.unwrap_or_else(|| uaor::Params::default().window_for(num_layers));
+            waiting.push((j.reply, j.want_trace, start.duration_since(j.enqueued), window, uaor.is_some()));
             inputs.push((j.obs, j.opts));
         }
         let results = predict_isolated(policy, &inputs);
         let compute = start.elapsed();
         let queue: Vec<Duration> = waiting.iter().map(|w| w.2).collect();
+        let alert = self.cfg.uncertainty.alert;
         self.metrics.batch(&self.cfg.name, inputs.len(), &queue, compute);
         let n = inputs.len();
-        for ((reply, want_trace, queue), result) in waiting.into_iter().zip(results) {
+        for ((reply, want_trace, queue, window, uaor_on), result) in waiting.into_iter().zip(results) {
             // The one gate every family's answer passes: finite, in bounds, or not sent.
             let answer = result.and_then(|mut prediction| {
                 let clipped = crate::engine::safety::enforce(self.cfg.action_safety, policy.info(), &mut prediction.actions).inspect_err(|e| {
@@ -306,10 +330,12 @@ impl Worker {
                 if let Some(t) = &prediction.trace {
                     self.metrics.trace(&self.cfg.name, t);
                 }
+                let certainty = Certainty::assess(prediction.trace.as_ref(), window, uaor_on, alert);
+                self.metrics.uncertainty(&self.cfg.name, &certainty);
                 if !want_trace {
                     prediction.trace = None;
                 }
-                Reply { prediction, queue, compute, batch_size: n, clipped }
+                Reply { prediction, queue, compute, batch_size: n, clipped, certainty }
             });
             let _ = reply.send(answer);
         }

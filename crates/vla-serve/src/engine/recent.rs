@@ -18,10 +18,7 @@ pub struct Recent {
 impl Recent {
     /// Keeps `trace` (each decoding step of an autoregressive model as its own forward).
     pub fn push(&self, model: &str, trace: &PolicyTrace) {
-        let forwards: Vec<&uaor::Trace> = match trace {
-            PolicyTrace::Single(t) => vec![t],
-            PolicyTrace::Steps { steps } => steps.iter().collect(),
-        };
+        let forwards = trace.forwards();
         let mut all = self.traces.lock().unwrap_or_else(PoisonError::into_inner);
         let q = all.entry(model.to_string()).or_default();
         for t in forwards {

@@ -8,9 +8,14 @@ use vla_models::policies::{PolicyInfo, Prediction};
 
 use crate::config::Limits;
 use crate::engine::metrics::Metrics;
+use crate::engine::timeline::{join, Placement, Timeline};
+use crate::engine::uncertainty::Certainty;
 use crate::engine::{Engine, ModelHandle};
 use crate::error::{Code, ServeError, ServeResult};
+use crate::request::chunking::{plan, JoinPlan, Method};
 use crate::request::{decode, RequestInput};
+use vla_models::chunking::GuideRequest;
+use vla_models::policies::PredictOptions;
 
 pub struct App {
     pub engine: Arc<Engine>,
@@ -38,6 +43,10 @@ pub struct Answer {
     pub timing: Timing,
     /// Action values the safety gate clamped into the declared bounds.
     pub clipped: usize,
+    /// How sure the policy was; served with every answer.
+    pub certainty: Certainty,
+    /// Where the chunk sits on the robot's clock and how it was joined.
+    pub placement: Placement,
 }
 
 fn ms(d: Duration) -> f64 {
@@ -66,12 +75,25 @@ impl App {
         self.authorize(header).is_ok()
     }
 
-    /// One predict request from any front end; `api` labels metrics.
+    /// One stateless predict request from any front end; `api` labels metrics.
     pub async fn predict(&self, model: Option<&str>, input: RequestInput, client_deadline: Option<Duration>, api: &'static str) -> ServeResult<Answer> {
+        self.predict_stream(model, input, client_deadline, api, &mut Timeline::default()).await
+    }
+
+    /// One request of a stream: its chunk is joined to the one `stream` sent last, and
+    /// remembered for the next.
+    pub async fn predict_stream(
+        &self,
+        model: Option<&str>,
+        input: RequestInput,
+        client_deadline: Option<Duration>,
+        api: &'static str,
+        stream: &mut Timeline,
+    ) -> ServeResult<Answer> {
         let start = Instant::now();
         let label = model.filter(|m| !m.is_empty()).unwrap_or("").to_string();
         let mut guard = CancelGuard { app: self, model: self.model_label(&label), api, armed: true };
-        let result = self.predict_inner(model, input, self.deadline(client_deadline, start), start).await;
+        let result = self.predict_inner(model, input, self.deadline(client_deadline, start), start, stream).await;
         guard.armed = false;
         let name = result.as_ref().map(|a| a.model.clone()).unwrap_or(guard.model.clone());
         let code = result.as_ref().map_or_else(|e| e.code.as_str(), |_| "ok");
@@ -90,15 +112,30 @@ impl App {
         }
     }
 
-    async fn predict_inner(&self, model: Option<&str>, input: RequestInput, deadline: Option<Instant>, start: Instant) -> ServeResult<Answer> {
+    async fn predict_inner(
+        &self,
+        model: Option<&str>,
+        mut input: RequestInput,
+        deadline: Option<Instant>,
+        start: Instant,
+        stream: &mut Timeline,
+    ) -> ServeResult<Answer> {
         let handle: Arc<ModelHandle> = self.engine.get(model)?.clone();
         let info = handle.info()?;
+        let knobs = std::mem::take(&mut input.timeline);
+        let committed = stream.committed(&handle.name, knobs.timestep.unwrap_or(0));
+        let plan = plan(&knobs, &info, &handle.join, committed, handle.latency.seconds())?;
         let decode_info = info.clone();
         let (obs, opts) = tokio::task::spawn_blocking(move || decode(input, &decode_info))
             .await
             .map_err(|e| ServeError::internal(format!("request decoding failed: {e}")))??;
+        let opts = with_guide(opts, &plan);
         let preprocess = start.elapsed();
-        let reply = handle.predict(obs, opts, deadline).await?;
+        let mut reply = handle.predict(obs, opts, deadline).await?;
+        handle.latency.observe(start.elapsed().as_secs_f64());
+        let (joined, placement) = join(&plan, &reply.prediction.actions);
+        reply.prediction.actions = joined.actions;
+        stream.remember(&handle.name, plan.start_timestep, &reply.prediction.actions);
         let timing = Timing {
             queue_ms: ms(reply.queue),
             preprocess_ms: ms(preprocess),
@@ -106,8 +143,24 @@ impl App {
             total_ms: ms(start.elapsed()),
             batch_size: reply.batch_size,
         };
-        Ok(Answer { model: handle.name.clone(), info, prediction: reply.prediction, timing, clipped: reply.clipped })
+        Ok(Answer { model: handle.name.clone(), info, prediction: reply.prediction, timing, clipped: reply.clipped, certainty: reply.certainty, placement })
     }
+}
+
+/// RTC hands the committed actions to the flow-matching head (a cross-fade needs nothing
+/// from the model); with nothing committed there is nothing to guide toward.
+fn with_guide(mut opts: PredictOptions, plan: &JoinPlan) -> PredictOptions {
+    if let (Method::Rtc(r), false) = (plan.method, plan.prev.is_empty()) {
+        let guide = GuideRequest {
+            prev: plan.prev.clone(),
+            delay: plan.delay,
+            schedule: r.schedule,
+            execution_horizon: r.execution_horizon,
+            max_guidance: r.max_guidance,
+        };
+        opts.rtc = Some(guide);
+    }
+    opts
 }
 
 /// Counts a request whose caller went away (its future dropped) as `cancelled`.

@@ -39,6 +39,7 @@ pub fn load(cfg: &ModelConfig, stage: &dyn Fn(&str)) -> anyhow::Result<Box<dyn P
         lens_dtype: cfg.lens_dtype.map(|d| d.dtype()),
         device,
         kernels: vla_models::nn::kernels::chosen().clone(),
+        allow_unused_weights: cfg.allow_unused_weights,
     };
     let spec = dir.to_str().with_context(|| format!("{}: path is not UTF-8", dir.display()))?;
     let policy = load_policy(spec, &choices)?;

@@ -1,6 +1,7 @@
 //! One request decoder for every front end (REST, gRPC, `/act`): wire-neutral input in,
 //! a validated `Observation` and `PredictOptions` out, each error naming its field.
 
+pub mod chunking;
 mod image;
 pub mod overrides;
 
@@ -54,6 +55,8 @@ pub struct RequestInput {
     pub noise: Vec<f32>,
     pub steps: Option<u32>,
     pub guidance: Option<f32>,
+    /// The action timeline: step, delay, committed actions, how to join.
+    pub timeline: chunking::TimelineInput,
 }
 
 /// Decodes and checks `input` against the model's metadata.
