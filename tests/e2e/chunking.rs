@@ -8,6 +8,10 @@ use common::*;
 use serde_json::{json, Value};
 use tokio_stream::StreamExt;
 
+/// The tests that time or load the machine (π0's guided chunks, real server latency) take
+/// turns, so one's latency is not another's compute.
+static HEAVY: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// The demo model with extra model keys (after `[[models]]`).
 fn demo_model_with(extra: &str) -> String {
     format!("[[models]]\nname = \"demo\"\nfamily = \"openvla-oft\"\ncheckpoint = \"builtin:demo\"\nnum_images = 2\n{extra}\n")
@@ -224,14 +228,12 @@ fn pi0_body(i: usize) -> Value {
 }
 
 /// RTC against `tools/reference/pi0_rtc_fixtures.py` (torch.autograd through the reference
-/// expert): the same noise, committed actions, d, s and β give the same chunk.
-/// Open: with β = 0 the plain-op expert matches the reference (6e-7), and its VJP matches finite
-/// differences (`heads::rtc`), yet the guided chunk differs (the correction is ~8× weaker than
-/// the reference's at τ = 1); run with `--ignored` while that is tracked down.
+/// expert): the same noise, committed actions, d, s and β give the same chunk, for the exp and
+/// linear schedules (the exp one once divided by e^e − 1 instead of e − 1: W ~8× too small).
 #[tokio::test]
-#[ignore = "RTC parity with the PyTorch reference is open (issue 22): the correction differs"]
 async fn rtc_matches_the_pytorch_reference() {
     bounded(async {
+        let _turn = HEAVY.lock().await;
         let s = pi0_server("").ready().await;
         let fixture: Value = serde_json::from_str(&std::fs::read_to_string(fixture_dir("pi0").join("rtc.json")).unwrap()).unwrap();
         let c = reqwest::Client::new();
@@ -258,9 +260,56 @@ async fn rtc_matches_the_pytorch_reference() {
     .await
 }
 
+/// The cost of one RTC-guided denoising step against an unguided one (BENCHMARKS.md, issue 22):
+/// `timing_ms.model` at 10 and 2 Euler steps, best of three each, so the prefix pass cancels
+/// out of (T₁₀ − T₂)/8. Run on demand: it only prints.
+#[tokio::test]
+#[ignore = "timing: cargo test --release -p vla-serve --test e2e_chunking rtc_step_cost -- --ignored --nocapture"]
+async fn rtc_step_cost() {
+    bounded(async {
+        let _turn = HEAVY.lock().await;
+        let s = pi0_server("").ready().await;
+        let fixture: Value = serde_json::from_str(&std::fs::read_to_string(fixture_dir("pi0").join("rtc.json")).unwrap()).unwrap();
+        let c = reqwest::Client::new();
+        let url = format!("{}/v1/predict", s.rest);
+        let body = |guided: bool, steps: u32| {
+            let mut b = pi0_body(0);
+            b["steps"] = json!(steps);
+            if guided {
+                b["prev_actions"] = fixture["prev_actions"].clone();
+                b["delay_steps"] = fixture["delay_steps"].clone();
+                b["rtc"] = json!({"schedule": "exp", "max_guidance": 5.0, "execution_horizon": fixture["execution_horizon"]});
+            }
+            b
+        };
+        // Warm-up: the first guided request also reads the plain-op expert.
+        for guided in [false, true] {
+            post(&c, &url, &body(guided, 1)).await;
+        }
+        let mut best = std::collections::BTreeMap::new();
+        for _ in 0..3 {
+            for guided in [false, true] {
+                for steps in [2u32, 10] {
+                    let (status, a) = post(&c, &url, &body(guided, steps)).await;
+                    assert_eq!(status, 200, "{a}");
+                    let ms = a["timing_ms"]["model"].as_f64().unwrap();
+                    let e = best.entry((guided, steps)).or_insert(f64::INFINITY);
+                    *e = f64::min(*e, ms);
+                }
+            }
+        }
+        let per_step = |guided: bool| (best[&(guided, 10)] - best[&(guided, 2)]) / 8.0;
+        let (plain, rtc) = (per_step(false), per_step(true));
+        eprintln!("pi0 tiny model ms (best of 3): {best:?}");
+        eprintln!("per denoising step: unguided {plain:.2} ms, RTC-guided {rtc:.2} ms ({:.1}x)", rtc / plain);
+    })
+    .await
+}
+
 /// A simulated robot on a virtual clock at a fixed control rate, against one `Session`: every
-/// `every` steps it sends the observation of that step, and the answer lands `delay` steps
-/// later (the injected latency), while it keeps executing the chunk it has. It switches to the
+/// `every` steps it sends the observation of that step, and the answer lands some steps later
+/// ([`Landing`]: a stated latency, or the server's real one), while it keeps executing the
+/// chunk it has. It switches to the
 /// new chunk then, indexing it by the robot's clock (row = step − start_timestep).
 struct Robot {
     /// One executed action per control step, with the chunk and row it came from.
@@ -269,34 +318,64 @@ struct Robot {
     switches: Vec<usize>,
     /// Every answer's frozen rows equalled what the robot had executed at those steps.
     frozen_exact: bool,
+    /// Per joined answer: the server's d, whether it estimated it, and the steps that passed.
+    delays: Vec<(usize, bool, usize)>,
 }
 
-async fn run_robot(s: &Server, frame: impl Fn(usize) -> pb::Observation, delay: usize, every: usize, chunks: usize) -> Robot {
+/// When an answer lands on the robot's clock.
+#[derive(Clone, Copy)]
+enum Landing {
+    /// A fixed number of steps after its observation (a virtual latency).
+    After(usize),
+    /// The control steps that really passed at `hz` while the server answered (wall time).
+    Measured { hz: f64 },
+}
+
+async fn run_robot(s: &Server, frame: impl Fn(usize) -> pb::Observation, landing: Landing, every: usize, chunks: usize) -> Robot {
     let mut g = grpc_client(s).await;
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     let mut answers = g.session(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
-    let mut robot = Robot { executed: vec![], switches: vec![], frozen_exact: true };
+    let mut robot = Robot { executed: vec![], switches: vec![], frozen_exact: true, delays: vec![] };
     let mut current: Option<(usize, Vec<Vec<f64>>)> = None;
+    // The robot observes every `every` steps, or as soon as the last answer has landed.
+    let mut t = 0;
     for k in 0..chunks {
-        let t = k * every;
+        let sent = std::time::Instant::now();
         tx.send(frame(t)).await.unwrap();
         let c = answers.next().await.unwrap().unwrap();
+        let waited = sent.elapsed().as_secs_f64();
         assert!(c.error.is_none(), "{:?}", c.error);
         let timeline = c.timeline.clone().unwrap();
         assert_eq!(timeline.start_timestep as usize, t);
         let rows = rows(&c);
+        let delay = match landing {
+            Landing::After(d) => d,
+            Landing::Measured { hz } => (waited * hz).ceil() as usize,
+        };
         // The first chunk has nothing to join: the robot waits for it and starts at once.
         let switch = if current.is_none() { t } else { t + delay };
+        if let Some((start, prev)) = &current {
+            assert!(switch <= start + prev.len(), "chunk {k} landed at step {switch}, after the previous chunk ran out at {}", start + prev.len());
+            robot.delays.push((timeline.delay_steps as usize, timeline.delay_estimated, delay));
+        }
         while robot.executed.len() < switch {
             let (start, prev) = current.as_ref().unwrap();
             let step = robot.executed.len();
             robot.executed.push((prev[step - start].clone(), k - 1, step - start));
         }
+        // A frozen row is what the robot executed at its step, or (where the answer landed
+        // before that step) what it was about to execute from the previous chunk.
         for (i, row) in rows.iter().enumerate().take(timeline.frozen_steps as usize) {
-            robot.frozen_exact &= robot.executed[t + i].0 == *row;
+            let committed = match (robot.executed.get(t + i), &current) {
+                (Some(e), _) => Some(&e.0),
+                (None, Some((start, prev))) => prev.get(t + i - start),
+                (None, None) => None,
+            };
+            robot.frozen_exact &= committed == Some(row);
         }
         robot.switches.push(switch);
         current = Some((t, rows));
+        t = (t + every).max(switch);
     }
     let (start, last) = current.unwrap();
     while robot.executed.len() < start + last.len() {
@@ -342,8 +421,8 @@ async fn a_simulated_robot_switches_more_smoothly_with_a_cross_fade() {
                 o
             }
         };
-        let plain = run_robot(&s, frame(false), delay, every, chunks).await;
-        let faded = run_robot(&s, frame(true), delay, every, chunks).await;
+        let plain = run_robot(&s, frame(false), Landing::After(delay), every, chunks).await;
+        let faded = run_robot(&s, frame(true), Landing::After(delay), every, chunks).await;
         for r in [&plain, &faded] {
             r.assert_no_gaps();
             assert_eq!(r.executed.len(), (chunks - 1) * every + 8, "every control step gets exactly one action");
@@ -357,11 +436,67 @@ async fn a_simulated_robot_switches_more_smoothly_with_a_cross_fade() {
     .await
 }
 
+/// The OFT robot against a server slowed for real: with `max_batch = 2` a lone frame waits out
+/// the batcher's 120 ms window (`batch_wait_ms`, the injected latency) before the model runs,
+/// and no frame states its delay: each frame sends the robot's control rate, and the server
+/// estimates d from its running latency. The rate is set so that the measured latency is 30 %
+/// of the 8-step horizon (2.4 steps; 20 Hz where the demo model runs in ~0 ms, ~9 Hz on a
+/// loaded 2-core machine). The robot switches when each answer really lands (its wall time in
+/// control steps); plain switching (schedule `zeros`) against a linear cross-fade.
+#[tokio::test]
+async fn a_simulated_robot_against_real_server_latency() {
+    bounded(async {
+        let _turn = HEAVY.lock().await;
+        let s = Server::demo_with("[limits]\nmax_batch = 2\nbatch_wait_ms = 120").ready().await;
+        let mut g = grpc_client(&s).await;
+        let mut latency = Vec::new();
+        for i in 0..4 {
+            let sent = std::time::Instant::now();
+            g.predict(pb::PredictRequest { observation: Some(observation(0)) }).await.unwrap();
+            if i > 0 {
+                latency.push(sent.elapsed().as_secs_f64());
+            }
+        }
+        latency.sort_by(f64::total_cmp);
+        assert!(latency[0] >= 0.12, "the batcher's window is the floor of the latency: {latency:?}");
+        let hz = (2.4 / latency[1]).min(20.0);
+        let (every, chunks) = (3usize, 10usize);
+        let frame = |schedule: pb::Schedule| {
+            move |t: usize| {
+                let mut o = observation(t as u64);
+                o.trace = false;
+                o.proprio = proprio((t as f32 * 0.37).sin() * 0.3);
+                o.control_hz = Some(hz);
+                o.crossfade = Some(pb::CrossfadeOverrides { schedule: schedule as i32, execution_horizon: None });
+                o
+            }
+        };
+        let landing = Landing::Measured { hz };
+        let plain = run_robot(&s, frame(pb::Schedule::Zeros), landing, every, chunks).await;
+        let faded = run_robot(&s, frame(pb::Schedule::Linear), landing, every, chunks).await;
+        for r in [&plain, &faded] {
+            r.assert_no_gaps();
+            // With no gaps, ending on the last chunk's last row: every step got exactly one action.
+            let last = r.executed.last().map(|e| (e.1, e.2));
+            assert_eq!(last, Some((chunks - 1, 7)), "every control step gets exactly one action");
+            assert!(r.frozen_exact, "the executed actions at each switch are the frozen prefix");
+            // The running latency is ~2.4 steps: d is estimated, never stated, and not 0.
+            assert!(r.delays.iter().all(|&(d, estimated, _)| estimated && d >= 2), "{:?}", r.delays);
+        }
+        let (p, f) = (plain.max_switch_jump(2), faded.max_switch_jump(2));
+        eprintln!("OFT demo, real latency {:.0} ms at {hz:.1} Hz: (server d, estimated, steps passed) {:?}", latency[1] * 1e3, faded.delays);
+        eprintln!("OFT demo, real latency: max jump at switches plain {p:.4}, cross-fade {f:.4}");
+        assert!(f < p, "cross-fade {f} vs plain {p}");
+    })
+    .await
+}
+
 /// π0 (the tiny fixture, horizon 50): a delay of 15 steps (30 %), a new chunk every 25 steps;
 /// RTC guidance against plain switching.
 #[tokio::test]
 async fn a_simulated_robot_switches_more_smoothly_with_rtc() {
     bounded(async {
+        let _turn = HEAVY.lock().await;
         let s = pi0_server("").ready().await;
         let body = pi0_body(0);
         let images: Vec<pb::Image> = body["images"]
@@ -395,8 +530,8 @@ async fn a_simulated_robot_switches_more_smoothly_with_rtc() {
                 o
             }
         };
-        let plain = run_robot(&s, frame(false), delay, every, chunks).await;
-        let guided = run_robot(&s, frame(true), delay, every, chunks).await;
+        let plain = run_robot(&s, frame(false), Landing::After(delay), every, chunks).await;
+        let guided = run_robot(&s, frame(true), Landing::After(delay), every, chunks).await;
         for r in [&plain, &guided] {
             r.assert_no_gaps();
             assert_eq!(r.executed.len(), (chunks - 1) * every + 50, "every control step gets exactly one action");

@@ -7,10 +7,16 @@ use std::time::Instant;
 
 use vla_models::nn::tier::Tier;
 
-/// Multiply-adds per chain per probe call: long enough (~10–50 ms) to swamp thread start-up.
-const ITERS: u64 = 2_000_000;
+/// Multiply-adds per chain per probe call: long enough (~30–100 ms) to swamp thread start-up
+/// and a VM's scheduling noise (at 2 M, Zen 4's probe read 100–230 GFLOP/s run to run, below
+/// what our own `vdpbf16ps` kernel measured).
+const ITERS: u64 = 6_000_000;
 
-/// GFLOP/s of `tier`'s probe on every core at once (best of 3), or `None` where the CPU lacks
+/// Independent chains of the zmm probes: 24 of the 32 registers, so that neither a two-pipe
+/// core (Zen 4) nor a long-latency `vdpbf16ps` runs short of work in flight.
+const ZMM_CHAINS: usize = 24;
+
+/// GFLOP/s of `tier`'s probe on every core at once (best of 5), or `None` where the CPU lacks
 /// the tier (or it has no probe: plain Rust).
 pub(crate) fn probe(tier: Tier) -> Option<f64> {
     if !tier.available() {
@@ -19,14 +25,14 @@ pub(crate) fn probe(tier: Tier) -> Option<f64> {
     let flops_per_iter = match tier {
         Tier::Scalar => return None,
         Tier::Avx2 => 12.0 * 8.0 * 2.0,
-        Tier::Avx512 => 16.0 * 16.0 * 2.0,
-        Tier::Avx512Bf16 => 16.0 * 16.0 * 4.0,
+        Tier::Avx512 => ZMM_CHAINS as f64 * 16.0 * 2.0,
+        Tier::Avx512Bf16 => ZMM_CHAINS as f64 * 16.0 * 4.0,
         Tier::Amx => 4.0 * 16.0 * 16.0 * 32.0 * 2.0,
     };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let iters = if tier == Tier::Amx { ITERS / 8 } else { ITERS };
     let mut best = 0f64;
-    for _ in 0..3 {
+    for _ in 0..5 {
         let t = Instant::now();
         std::thread::scope(|s| {
             for _ in 0..threads {
@@ -77,7 +83,7 @@ mod x86 {
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn avx512(iters: u64) {
         let (b, c) = (_mm512_set1_ps(black_box(0.999)), _mm512_set1_ps(black_box(1e-3)));
-        let mut acc = [_mm512_set1_ps(1.0); 16];
+        let mut acc = [_mm512_set1_ps(1.0); super::ZMM_CHAINS];
         for _ in 0..iters {
             for a in acc.iter_mut() {
                 *a = _mm512_fmadd_ps(*a, b, c);
@@ -89,7 +95,7 @@ mod x86 {
     #[target_feature(enable = "avx512f,avx512bf16")]
     pub(super) unsafe fn dpbf16(iters: u64) {
         let x: __m512bh = std::mem::transmute(_mm512_set1_epi16(black_box(0x3f80)));
-        let mut acc = [_mm512_set1_ps(1.0); 16];
+        let mut acc = [_mm512_set1_ps(1.0); super::ZMM_CHAINS];
         for _ in 0..iters {
             for a in acc.iter_mut() {
                 *a = _mm512_dpbf16_ps(*a, x, x);

@@ -17,7 +17,8 @@ pub enum Schedule {
     /// 1 up to `s`: the previous chunk is kept until the horizon, then a hard switch.
     Ones,
     Linear,
-    /// `c·(e^c − 1)/(e − 1)` of the linear `c`: the paper's default.
+    /// `c·(e^c − 1)/(e − 1)` of the linear `c` (openpi's `get_prefix_weights`): the paper's
+    /// default.
     #[default]
     Exp,
 }
@@ -62,7 +63,8 @@ pub fn prefix_weights(schedule: Schedule, frozen: usize, end: usize, total: usiz
                 Schedule::Zeros => 0.0,
                 Schedule::Ones => 1.0,
                 Schedule::Linear => c,
-                Schedule::Exp => c * c.exp_m1() / std::f64::consts::E.exp_m1(),
+                // Divided by e − 1 (so c = 1 stays 1), not e^e − 1.
+                Schedule::Exp => c * c.exp_m1() / (std::f64::consts::E - 1.0),
             }
         })
         .collect()
@@ -134,12 +136,42 @@ mod tests {
         let lin = prefix_weights(Schedule::Linear, 2, 6, 8);
         let want = [1.0, 1.0, 0.8, 0.6, 0.4, 0.2, 0.0, 0.0];
         assert!(lin.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{lin:?}");
+        // c·(e^c − 1)/(e − 1) at c = 0.8, 0.6, 0.4, 0.2, worked out by hand (Python's math.expm1).
         let exp = prefix_weights(Schedule::Exp, 2, 6, 8);
-        let c: f64 = 0.8;
-        assert!((exp[2] - c * c.exp_m1() / std::f64::consts::E.exp_m1()).abs() < 1e-12 && exp[1] == 1.0 && exp[6] == 0.0);
+        let want = [1.0, 1.0, 0.5705890189580984, 0.2870723952639777, 0.1144922071561075, 0.02577024961716831, 0.0, 0.0];
+        assert!(exp.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{exp:?}");
         assert_eq!(prefix_weights(Schedule::Zeros, 2, 6, 8), [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         assert_eq!(prefix_weights(Schedule::Ones, 2, 6, 8), [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
         assert!(["zeros", "ones", "linear", "exp"].iter().all(|n| Schedule::parse(n).map(Schedule::name) == Some(*n)));
+    }
+
+    /// `lerobot.policies.rtc` 0.4.4 (PyPI), `RTCProcessor.get_prefix_weights(start, end,
+    /// total)` for each schedule, printed in float32 to 7 digits (trailing zeros left off);
+    /// CI has no lerobot, so its numbers are committed here.
+    #[test]
+    fn weights_agree_with_lerobot_0_4_4() {
+        #[rustfmt::skip]
+        let lerobot: &[(Schedule, usize, usize, usize, &[f64])] = &[
+            (Schedule::Zeros, 3, 3, 8, &[1.0, 1.0, 1.0]),
+            (Schedule::Zeros, 0, 4, 6, &[]),
+            (Schedule::Zeros, 4, 9, 9, &[1.0, 1.0, 1.0, 1.0]),
+            (Schedule::Ones, 3, 3, 8, &[1.0, 1.0, 1.0]),
+            (Schedule::Ones, 0, 4, 6, &[1.0, 1.0, 1.0, 1.0]),
+            (Schedule::Ones, 4, 9, 9, &[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]),
+            (Schedule::Linear, 3, 3, 8, &[1.0, 1.0, 1.0]),
+            (Schedule::Linear, 0, 4, 6, &[0.8, 0.6, 0.4, 0.2]),
+            (Schedule::Linear, 4, 9, 9, &[1.0, 1.0, 1.0, 1.0, 0.8333333, 0.6666666, 0.5, 0.3333333, 0.1666667]),
+            (Schedule::Linear, 5, 25, 50, &[1.0, 1.0, 1.0, 1.0, 1.0, 0.952381, 0.9047619, 0.8571429, 0.8095238, 0.7619048, 0.7142857, 0.6666667, 0.6190476, 0.5714285, 0.5238095, 0.4761905, 0.4285714, 0.3809524, 0.3333333, 0.2857143, 0.2380952, 0.1904762, 0.1428571, 0.0952381, 0.04761905]),
+            (Schedule::Exp, 3, 3, 8, &[1.0, 1.0, 1.0]),
+            (Schedule::Exp, 0, 4, 6, &[0.570589, 0.2870724, 0.1144922, 0.02577025]),
+            (Schedule::Exp, 4, 9, 9, &[1.0, 1.0, 1.0, 1.0, 0.630948, 0.367706, 0.1887703, 0.07674575, 0.01759126]),
+            (Schedule::Exp, 5, 25, 50, &[1.0, 1.0, 1.0, 1.0, 1.0, 0.8823174, 0.7747363, 0.676632, 0.5874152, 0.5065317, 0.4334592, 0.3677061, 0.3088096, 0.2563341, 0.2098697, 0.1690309, 0.1334547, 0.1027999, 0.07674575, 0.05499052, 0.03725067, 0.02325973, 0.01276732, 0.005538241, 0.001351601]),
+        ];
+        for &(schedule, start, end, total, head) in lerobot {
+            let ours = prefix_weights(schedule, start, end, total);
+            let want = head.iter().copied().chain(std::iter::repeat(0.0)).take(total);
+            assert!(ours.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6), "{schedule:?} ({start}, {end}, {total}): {ours:?} vs {head:?}");
+        }
     }
 
     #[test]

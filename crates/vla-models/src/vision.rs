@@ -248,10 +248,11 @@ impl Attention {
         // timm: qkv.reshape(B, N, 3, heads, head_dim).permute(2, 0, 3, 1, 4)
         let qkv = self.qkv.forward(xs)?.reshape((b, n, 3, self.num_heads, self.head_dim))?;
         let qkv = qkv.permute((2, 0, 3, 1, 4))?.to_dtype(DType::F32)?;
-        // The attention core runs in f32: it is ~2% of the FLOPs and keeps bf16 softmax exact-ish.
+        // The attention core's softmax runs in f32; its products in the weights' dtype where the
+        // CPU has bf16 products (a bf16 model: as torch's bf16 attention rounds them).
         let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
         let scale = (self.head_dim as f64).powf(-0.5);
-        let out = crate::nn::attention(&q, &k, &v, scale, None, false)?.transpose(1, 2)?.reshape((b, n, d))?;
+        let out = crate::nn::attention_in(&q, &k, &v, scale, None, false, self.qkv.dtype())?.transpose(1, 2)?.reshape((b, n, d))?;
         Ok(self.proj.forward(&out.to_dtype(xs.dtype())?)?)
     }
 }

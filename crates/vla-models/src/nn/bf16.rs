@@ -455,6 +455,76 @@ mod x86 {
                 _ => {}
             }
         };
+        ($blk:expr, $f:ident, [$($r:literal),*], $k0:expr, $depth:expr) => {
+            match $blk.rows {
+                $($r => $f::<$r>($blk, $k0, $depth),)*
+                _ => {}
+            }
+        };
+    }
+
+    /// Depths per pass of the zmm kernels, their sums kept in `c` between passes: a group's
+    /// panels for one pass (4 × 64 KiB) stay in L2 for every row block of the task, a row
+    /// block's slice (8 rows, 16 KiB) in L1 for the group's column blocks, whatever the depth
+    /// (Llama-7B's 11008-deep down projection would need 2.8 MiB of L2 per group at once).
+    /// On the Zen 4 VM `bench gemm` could not tell 512, 1024 and the whole depth apart at the
+    /// bench shapes (run-to-run noise ±30 %, BENCHMARKS.md).
+    const ZMM_KC: usize = 1024;
+
+    /// A task's share pass by pass (depth outermost), `$f::<R>(blk, k0, depth)` per block.
+    macro_rules! zmm_task {
+        ($s:expr, $rb:expr, $f:ident, [$($r:literal),*]) => {{
+            let kp = $s.w.kp;
+            for k0 in (0..kp).step_by(ZMM_KC) {
+                let depth = ZMM_KC.min(kp - k0);
+                for r0 in $s.rows.clone().step_by($rb) {
+                    for cb in $s.cbs.clone() {
+                        let blk = $s.block(r0, ($rb).min($s.m - r0), cb);
+                        by_rows!(&blk, $f, [$($r),*], k0, depth);
+                    }
+                }
+            }
+        }};
+    }
+
+    /// Row `i`'s two panels' masks for a block of `cols` columns.
+    fn col_masks(cols: usize) -> (__mmask16, __mmask16) {
+        let bits = |n: usize| if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 };
+        (bits(cols), bits(cols.saturating_sub(NR)))
+    }
+
+    /// The sums of a pass starting at depth `k0`: zero on the first, else what the previous
+    /// pass stored in `c` (so each output still sums its depth in one order).
+    #[target_feature(enable = "avx512f")]
+    unsafe fn zmm_resume<const R: usize>(blk: &Block, k0: usize) -> [[__m512; 2]; R] {
+        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        if k0 > 0 {
+            let (m0, m1) = col_masks(blk.cols);
+            for (i, acc) in acc.iter_mut().enumerate() {
+                let row = blk.c.add(i * blk.ldc);
+                *acc = [_mm512_maskz_loadu_ps(m0, row), _mm512_maskz_loadu_ps(m1, row.add(NR))];
+            }
+        }
+        acc
+    }
+
+    /// Stores a pass's sums into `c` (padded columns dropped), with the bias after the last.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn zmm_store<const R: usize>(blk: &Block, acc: &[[__m512; 2]; R], last: bool) {
+        let (m0, m1) = col_masks(blk.cols);
+        let bias = match (last, blk.bias) {
+            (true, Some(b)) => Some([_mm512_maskz_loadu_ps(m0, b.as_ptr()), _mm512_maskz_loadu_ps(m1, b.as_ptr().add(NR.min(b.len())))]),
+            _ => None,
+        };
+        for (i, acc) in acc.iter().enumerate() {
+            let row = blk.c.add(i * blk.ldc);
+            let (mut v0, mut v1) = (acc[0], acc[1]);
+            if let Some(b) = bias {
+                (v0, v1) = (_mm512_add_ps(v0, b[0]), _mm512_add_ps(v1, b[1]));
+            }
+            _mm512_mask_storeu_ps(row, m0, v0);
+            _mm512_mask_storeu_ps(row.add(NR), m1, v1);
+        }
     }
 
     /// AVX2 + FMA: bf16 widened to f32 by a shift, 4 rows × one panel at a time.
@@ -506,38 +576,34 @@ mod x86 {
         }
 
         unsafe fn block(&self, blk: &Block) {
-            by_rows!(blk, avx512, [1, 2, 3, 4, 5, 6]);
+            by_rows!(blk, avx512, [1, 2, 3, 4, 5, 6], 0, blk.kp);
+        }
+
+        unsafe fn task(&self, s: &Share) {
+            zmm_task!(s, 6, avx512, [1, 2, 3, 4, 5, 6]);
         }
     }
 
+    /// Depths `k0 .. k0 + depth` of a block.
     #[target_feature(enable = "avx512f")]
-    unsafe fn avx512<const R: usize>(blk: &Block) {
-        let (b0, b1) = (blk.b.as_ptr(), blk.b.as_ptr().add(NR * blk.kp));
+    unsafe fn avx512<const R: usize>(blk: &Block, k0: usize, depth: usize) {
+        let (b0, a) = (blk.b.as_ptr().add(k0 * NR), blk.a.as_ptr().add(k0));
+        let b1 = b0.add(NR * blk.kp);
         let hi_mask = _mm512_set1_epi32(0xffff_0000u32 as i32);
-        let mut acc = [[_mm512_setzero_ps(); 2]; R];
-        for r in 0..blk.kp / 2 {
+        let mut acc = zmm_resume::<R>(blk, k0);
+        for r in 0..depth / 2 {
             let u0 = _mm512_loadu_si512(b0.add(r * 2 * NR) as *const _);
             let u1 = _mm512_loadu_si512(b1.add(r * 2 * NR) as *const _);
             let (lo0, hi0) = (_mm512_castsi512_ps(_mm512_slli_epi32(u0, 16)), _mm512_castsi512_ps(_mm512_and_si512(u0, hi_mask)));
             let (lo1, hi1) = (_mm512_castsi512_ps(_mm512_slli_epi32(u1, 16)), _mm512_castsi512_ps(_mm512_and_si512(u1, hi_mask)));
             for (i, acc) in acc.iter_mut().enumerate() {
-                let pair = (blk.a.as_ptr().add(i * blk.lda + 2 * r) as *const u32).read_unaligned();
+                let pair = (a.add(i * blk.lda + 2 * r) as *const u32).read_unaligned();
                 let (a0, a1) = (_mm512_set1_ps(f32::from_bits(pair << 16)), _mm512_set1_ps(f32::from_bits(pair & 0xffff_0000)));
                 acc[0] = _mm512_fmadd_ps(a1, hi0, _mm512_fmadd_ps(a0, lo0, acc[0]));
                 acc[1] = _mm512_fmadd_ps(a1, hi1, _mm512_fmadd_ps(a0, lo1, acc[1]));
             }
         }
-        store512(blk, &acc);
-    }
-
-    #[target_feature(enable = "avx512f")]
-    unsafe fn store512<const R: usize>(blk: &Block, acc: &[[__m512; 2]; R]) {
-        let mut out = [[0f32; NB]; R];
-        for (o, acc) in out.iter_mut().zip(acc) {
-            _mm512_storeu_ps(o.as_mut_ptr(), acc[0]);
-            _mm512_storeu_ps(o.as_mut_ptr().add(NR), acc[1]);
-        }
-        blk.store(&out);
+        zmm_store(blk, &acc, k0 + depth == blk.kp);
     }
 
     /// AVX512-BF16: `vdpbf16ps`, a depth pair per lane per instruction, 8 rows × two panels.
@@ -549,25 +615,31 @@ mod x86 {
         }
 
         unsafe fn block(&self, blk: &Block) {
-            by_rows!(blk, dpbf16, [1, 2, 3, 4, 5, 6, 7, 8]);
+            by_rows!(blk, dpbf16, [1, 2, 3, 4, 5, 6, 7, 8], 0, blk.kp);
+        }
+
+        unsafe fn task(&self, s: &Share) {
+            zmm_task!(s, 8, dpbf16, [1, 2, 3, 4, 5, 6, 7, 8]);
         }
     }
 
+    /// Depths `k0 .. k0 + depth` of a block.
     #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn dpbf16<const R: usize>(blk: &Block) {
-        let (b0, b1) = (blk.b.as_ptr(), blk.b.as_ptr().add(NR * blk.kp));
-        let mut acc = [[_mm512_setzero_ps(); 2]; R];
-        for r in 0..blk.kp / 2 {
+    unsafe fn dpbf16<const R: usize>(blk: &Block, k0: usize, depth: usize) {
+        let (b0, a) = (blk.b.as_ptr().add(k0 * NR), blk.a.as_ptr().add(k0));
+        let b1 = b0.add(NR * blk.kp);
+        let mut acc = zmm_resume::<R>(blk, k0);
+        for r in 0..depth / 2 {
             let w0: __m512bh = std::mem::transmute(_mm512_loadu_si512(b0.add(r * 2 * NR) as *const _));
             let w1: __m512bh = std::mem::transmute(_mm512_loadu_si512(b1.add(r * 2 * NR) as *const _));
             for (i, acc) in acc.iter_mut().enumerate() {
-                let pair = (blk.a.as_ptr().add(i * blk.lda + 2 * r) as *const u32).read_unaligned();
+                let pair = (a.add(i * blk.lda + 2 * r) as *const u32).read_unaligned();
                 let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair as i32));
                 acc[0] = _mm512_dpbf16_ps(acc[0], av, w0);
                 acc[1] = _mm512_dpbf16_ps(acc[1], av, w1);
             }
         }
-        store512(blk, &acc);
+        zmm_store(blk, &acc, k0 + depth == blk.kp);
     }
 
     /// AMX-BF16: tiles 0–3 hold a 32 × 32 block's sums (rows 0–15 / 16–31 × panel 0 / 1),
@@ -726,7 +798,7 @@ mod tests {
     #[test]
     fn every_tier_matches_an_f64_product_at_ragged_shapes() -> candle_core::Result<()> {
         for tier in tiers() {
-            for (m, n, k) in [(1, 1, 1), (7, 17, 300), (13, 40, 513), (33, 65, 64), (56, 100, 256), (70, 33, 1000), (3, 5, 31)] {
+            for (m, n, k) in [(1, 1, 1), (7, 17, 300), (13, 40, 513), (33, 65, 64), (56, 100, 256), (70, 33, 1000), (3, 5, 31), (9, 50, 2500)] {
                 let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
                 let w = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
                 let bias = Tensor::randn(0f32, 1.0, n, &Device::Cpu)?;
@@ -748,7 +820,8 @@ mod tests {
     /// outputs equal to the f32 product rounded.
     #[test]
     fn a_row_gives_the_same_bits_alone_and_in_a_batch() -> candle_core::Result<()> {
-        let (n, k) = (70, 300);
+        // Deeper than one pass of the zmm kernels.
+        let (n, k) = (70, 1100);
         let w = Bf16Weight::pack(&Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?.to_dtype(DType::BF16)?)?;
         let x = Tensor::randn(0f32, 1.0, (3, 30, k), &Device::Cpu)?;
         for tier in tiers() {

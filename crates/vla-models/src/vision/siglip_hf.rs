@@ -105,8 +105,8 @@ impl Attention {
         let (b, n, d) = x.dims3()?;
         let (q, k, v) = (self.split(&self.q.forward(x)?)?, self.split(&self.k.forward(x)?)?, self.split(&self.v.forward(x)?)?);
         let scale = ((d / self.heads) as f64).powf(-0.5);
-        // Softmax in f32, as HF's eager attention does.
-        let o = crate::nn::attention(&q, &k, &v, scale, None, true)?.transpose(1, 2)?.reshape((b, n, d))?;
+        // Softmax in f32, as HF's eager attention does; the products in the weights' dtype.
+        let o = crate::nn::attention_in(&q, &k, &v, scale, None, true, self.q.dtype())?.transpose(1, 2)?.reshape((b, n, d))?;
         Ok(self.out.forward(&o)?)
     }
 }
