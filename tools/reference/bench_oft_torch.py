@@ -5,6 +5,8 @@
     python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --dtype f32 --iters 3 --warmup 1
     python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --dtype bf16 --iters 3 --warmup 1
     python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-bench --device cuda:0   # on a GPU
+    vla-serve synth openvla-oft --size 7b --out /tmp/oft-7b   # full size, ~15 GB of bf16
+    python3 tools/reference/bench_oft_torch.py --checkpoint /tmp/oft-7b --dtype bf16 --iters 1 --warmup 0 --configs off,entropy,all
 
 `vla-bench oft --torch` runs it as a child process with --checkpoint/--dtype/--threads/--iters/--warmup/
 --gamma/--device and parses the JSON lines on stdout (everything else goes to stderr). With `--device cuda:N`
@@ -23,7 +25,8 @@ embeddings -> bidirectional LLM -> head rows -> L1 head -> un-normalized float64
 Configurations (one JSON line each):
 - cold_start: `load_s` (checkpoint files -> reference modules in the compute dtype, like from_pretrained;
   imports excluded) + `first_forward_s` = `cold_start_s` (also written as `median_s`/`min_s`, so the Rust side
-  can compare it like the other lines);
+  can compare it like the other lines), with the process's peak RSS after the load and after the first
+  forward (`peak_rss_after_load_mb`, `peak_rss_mb`; every config line has the peak so far);
 - off: no UaOR; with per-stage medians `stages` {vision_projector_s (includes the cheap pixel normalization,
   proprio projector, tokenization and embedding, i.e. `build_inputs`), llm_s, head_s (head + un-normalize)};
 - entropy: trigger entropy, gamma --gamma, alpha --alpha, top-256, Action Entropy over the 56 placeholders,
@@ -42,6 +45,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import time
@@ -79,6 +83,11 @@ def lcg_images(seed: int, n: int = 2, size: int = 224) -> list[np.ndarray]:
             buf[i] = state >> 56
         out.append(np.frombuffer(bytes(buf), dtype=np.uint8).reshape(size, size, 3))
     return out
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set so far (Linux reports ru_maxrss in kB)."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 def _no_sync():
@@ -170,6 +179,7 @@ def main():
     ref = OpenVLAOFTRef(args.checkpoint, dtype=dtype, device=device)
     sync()
     load_s = time.perf_counter() - t0
+    peak_after_load = peak_rss_mb()
     first = ref.predict(obs["images"], obs["proprio"], obs["instruction"])
     sync()
     cold_s = time.perf_counter() - t0
@@ -188,6 +198,8 @@ def main():
                 "cold_start_s": round(cold_s, 4),
                 "seq_len": first["L"],
                 "finite": ok,
+                "peak_rss_after_load_mb": peak_after_load,
+                "peak_rss_mb": peak_rss_mb(),
             }
         ),
         flush=True,
@@ -263,6 +275,7 @@ def main():
             "overhead_vs_off": round(med / base - 1, 4) if base else None,
             "finite": finite(res),
             "action0": [round(float(v), 5) for v in res["actions"][0]],
+            "peak_rss_mb": peak_rss_mb(),
         }
         if res["entropy"] is not None:
             rec["entropy"] = [round(float(v), 4) for v in res["entropy"]]

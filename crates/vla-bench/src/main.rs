@@ -68,6 +68,11 @@ pub struct BenchArgs {
     /// Also run the PyTorch eager reference (needs python3 with torch + transformers).
     #[arg(long)]
     pub(crate) torch: bool,
+    /// `oft --torch`: run PyTorch's side to the end, then ours, instead of in lockstep rounds,
+    /// for checkpoints that do not fit in memory twice (the full 7B). Chosen on its own when
+    /// the weights in the served dtype exceed 40 % of MemAvailable.
+    #[arg(long)]
+    pub(crate) sequential: bool,
     #[arg(long, default_value_t = 2)]
     pub(crate) threads: usize,
     /// `cpu` or `cuda[:N]` (a `--features cuda` build); the PyTorch baseline runs on the same

@@ -1,5 +1,7 @@
 //! `vla-bench oft`: the full OpenVLA-OFT forward (pixels to un-normalized actions) at
-//! the bench size, UaOR off / entropy / all, plus cold start, beside the PyTorch reference.
+//! the bench size, UaOR off / entropy / all, plus cold start, beside the PyTorch reference:
+//! in lockstep rounds, or (`--sequential`, or on its own for a checkpoint such as the full
+//! 7B that does not fit in memory twice) PyTorch's side to the end and then ours.
 
 use std::time::Instant;
 
@@ -68,20 +70,41 @@ fn with_lens_bound(
     extra
 }
 
+/// Whether the checkpoint's weights in the served `dtype` exceed 40 % of MemAvailable: then
+/// both sides at once (each about 1.1× the weights, and the page cache their loads read
+/// through) would not fit.
+fn too_large_for_both(dir: &std::path::Path, dtype: candle_core::DType) -> anyhow::Result<bool> {
+    let weights = vla_models::checkpoint::Weights::open(dir)?;
+    let elements: usize = weights.keys().filter_map(|k| weights.shape(k)).map(|s| s.iter().product::<usize>()).sum();
+    let bytes = elements as f64 * dtype.size_in_bytes() as f64;
+    let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+    let available_kb = meminfo.lines().find_map(|l| l.strip_prefix("MemAvailable:")?.trim().strip_suffix("kB")?.trim().parse::<f64>().ok());
+    Ok(available_kb.is_some_and(|kb| bytes > 0.4 * kb * 1024.0))
+}
+
 pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let dir = a.checkpoint.clone().unwrap_or_else(|| default_checkpoint("oft-bench"));
     if !dir.join("config.json").exists() {
         tracing::info!(dir = %dir.display(), "synthesizing the bench OpenVLA-OFT checkpoint");
         synth::openvla_oft::synth(&dir, Size::Bench, 0, candle_core::DType::BF16)?;
     }
+    // A checkpoint that does not fit twice (the full 7B) runs the sides one after the other.
+    let sequential = a.torch && (a.sequential || too_large_for_both(&dir, a.dtype.dtype())?);
     // PyTorch loads and warms up first (its cold start then finds the page cache as ours does),
-    // then times each round right after ours.
-    let (mut torch_rounds, before) = match a.torch {
-        true => {
+    // then times each round right after ours. Sequential: PyTorch runs to the end and exits
+    // before we load (its memory is then the OS's again; ours, once dropped, is not all given
+    // back by the allocator), without the every-position lens, which at 7B adds two thirds of a
+    // forward per round.
+    let (mut torch_rounds, before) = match (a.torch, sequential) {
+        (true, false) => {
             let (t, cold) = TorchLockstep::start("bench_oft_torch.py", &dir, a)?;
             (Some(t), cold)
         }
-        false => (None, Vec::new()),
+        (true, true) => {
+            tracing::info!("sequential: PyTorch's side to the end first, then ours (no paired rounds)");
+            (None, crate::torch_baseline("bench_oft_torch.py", &dir, a, &["--configs=off,entropy,all".into()])?)
+        }
+        (false, _) => (None, Vec::new()),
     };
     let obs = observation()?;
     let rss_before = crate::rss_mb("VmRSS");
@@ -157,9 +180,19 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     drop(policy);
     let torch = match torch_rounds {
         Some(t) => before.into_iter().chain(t.finish()?).collect(),
-        None => Vec::new(),
+        None => before,
     };
-    report(a, "cold_start", cold, cold, 0, &torch, json!({"load_s": load_s, "memory": memory}));
+    let mut cold_extra = json!({"load_s": load_s, "memory": memory});
+    if let (Some(o), Some(t)) = (cold_extra.as_object_mut(), torch.iter().find(|r| r["config"] == "cold_start")) {
+        for (k, v) in [("torch_load_s", "load_s"), ("torch_first_forward_s", "first_forward_s"), ("torch_peak_rss_mb", "peak_rss_mb")] {
+            o.insert(k.into(), t[v].clone());
+        }
+        o.insert("torch_peak_rss_after_load_mb".into(), t["peak_rss_after_load_mb"].clone());
+    }
+    if let (Some(o), true) = (cold_extra.as_object_mut(), a.torch) {
+        o.insert("sides".into(), json!(if sequential { "sequential" } else { "lockstep" }));
+    }
+    report(a, "cold_start", cold, cold, 0, &torch, cold_extra);
     let (base_s, base_flops) = rows.first().map_or((0.0, 0), |r| (r.1, r.3));
     for ((name, med, inj, flops, uaor_s), paired_ratio) in rows.into_iter().zip(paired_ratios) {
         let mut extra = with_flops(json!({"layers": layers, "ratio_to_torch_paired": paired_ratio}), flops, med, probe);

@@ -24,7 +24,9 @@ const UNNORM_KEY: &str = "fractal20220817_data";
 fn dit_config(size: Size, token_size: usize) -> (String, DitConfig) {
     match size {
         Size::Tiny => ("DiT-tiny".into(), DitConfig { depth: 2, hidden_size: 32, num_heads: 2, token_size, ..DitConfig::default() }),
-        Size::Bench | Size::Width7b => ("DiT-S".into(), DitConfig { depth: 6, hidden_size: 384, num_heads: 4, token_size, ..DitConfig::default() }),
+        Size::Bench | Size::Width7b | Size::Full7b => {
+            ("DiT-S".into(), DitConfig { depth: 6, hidden_size: 384, num_heads: 4, token_size, ..DitConfig::default() })
+        }
     }
 }
 
@@ -82,6 +84,9 @@ fn timm_names(tensors: HashMap<String, Tensor>) -> HashMap<String, Tensor> {
 
 /// Writes the checkpoint into `dir` (created if needed).
 pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {
+    if size == Size::Full7b {
+        return Err(super::full_7b_unsupported());
+    }
     create_dir(dir)?;
     let s = sizes(size);
     let tokens = write_llama_tokenizer(dir)?;

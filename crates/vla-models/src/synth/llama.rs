@@ -16,6 +16,7 @@ pub fn synth(dir: &Path, size: Size, seed: u64, dtype: DType) -> Result<()> {
         Size::Tiny => (LlamaSize::TINY, 512),
         Size::Bench => (LlamaSize::BENCH, 32064),
         Size::Width7b => (LlamaSize::WIDTH_7B, 32000),
+        Size::Full7b => return Err(super::full_7b_unsupported()),
     };
     let mut ts = TensorSet::new(seed, dtype);
     llama(&mut ts, "", &s, vocab)?;

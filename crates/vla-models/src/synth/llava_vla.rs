@@ -31,6 +31,7 @@ fn sizes(size: Size) -> Result<Sizes> {
         // Qwen2-0.5B's width, vocabulary and head layout on 8 layers; a 6-layer SigLIP.
         Size::Bench => Sizes { vit: [384, 1536, 6, 6], lm: [896, 4864, 8, 14, 2], base_vocab: 151_643 },
         Size::Width7b => return Err(super::width_7b_unsupported()),
+        Size::Full7b => return Err(super::full_7b_unsupported()),
     })
 }
 

@@ -7,6 +7,7 @@ pub mod llama;
 pub mod llava_vla;
 pub mod openvla_oft;
 pub mod pi0;
+pub mod stream;
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -18,7 +19,7 @@ use crate::checkpoint::{write_json, ShardWriter};
 use crate::rng::Rng;
 use crate::{Error, Result};
 
-/// Named preset sizes.
+/// Named preset sizes (`--size`: `tiny`, `bench`, `7b-width`, `7b`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Size {
     /// Seconds to load and run on a CPU; for tests and the demo server.
@@ -29,11 +30,20 @@ pub enum Size {
     /// ViTs: where a 7B model's time goes, at a size this machine can hold (`synth llama`,
     /// `openvla-oft` and `cogact` only).
     Width7b,
+    /// Every layer at the real shapes (OpenVLA-OFT only: DINOv2-L, SigLIP So400M, Llama-2-7B,
+    /// the OFT heads), ~15 GB in bf16, generated and written one tensor at a time
+    /// ([`stream`]), so that synthesizing it needs no more than a tensor's memory.
+    Full7b,
 }
 
 /// The error of a family that has no `7b-width` checkpoint.
 pub(crate) fn width_7b_unsupported() -> Error {
     Error::Config("size `7b-width` exists for llama, openvla-oft and cogact only".into())
+}
+
+/// The error of a family that has no full-size `7b` checkpoint.
+pub(crate) fn full_7b_unsupported() -> Error {
+    Error::Config("size `7b` exists for openvla-oft only".into())
 }
 
 impl std::str::FromStr for Size {
@@ -43,24 +53,39 @@ impl std::str::FromStr for Size {
             "tiny" => Ok(Size::Tiny),
             "bench" => Ok(Size::Bench),
             "7b-width" => Ok(Size::Width7b),
-            other => Err(Error::Config(format!("size `{other}` is not one of tiny, bench, 7b-width"))),
+            "7b" => Ok(Size::Full7b),
+            other => Err(Error::Config(format!("size `{other}` is not one of tiny, bench, 7b-width, 7b"))),
         }
     }
 }
 
-/// Collects named tensors as they are generated.
+/// Collects named tensors as they are generated, or (deferred, [`TensorSet::deferred`]) only
+/// what each would be: the plan a streamed checkpoint is written from.
 pub struct TensorSet {
     pub rng: Rng,
     pub tensors: Vec<(String, Tensor)>,
     dtype: DType,
+    /// Deferred: the tensors' specs, in the order they were asked for.
+    specs: Option<Vec<stream::Spec>>,
 }
 
 impl TensorSet {
     pub fn new(seed: u64, dtype: DType) -> Self {
-        Self { rng: Rng::new(seed), tensors: Vec::new(), dtype }
+        Self { rng: Rng::new(seed), tensors: Vec::new(), dtype, specs: None }
+    }
+
+    /// Records each tensor's name, shape, dtype and distribution instead of drawing it (nothing
+    /// is allocated); [`stream`] draws and writes them later, one at a time.
+    pub fn deferred(dtype: DType) -> Self {
+        Self { rng: Rng::new(0), tensors: Vec::new(), dtype, specs: Some(Vec::new()) }
     }
 
     pub fn normal(&mut self, name: impl Into<String>, shape: &[usize], mean: f32, std: f32) -> Result<()> {
+        if let Some(specs) = self.specs.as_mut() {
+            let index = specs.len() as u64;
+            specs.push(stream::Spec { name: name.into(), shape: shape.to_vec(), dtype: self.dtype, mean, std, index });
+            return Ok(());
+        }
         let n = shape.iter().product();
         let t = Tensor::from_vec(self.rng.normal(n, mean, std), shape, &Device::Cpu)?.to_dtype(self.dtype)?;
         self.tensors.push((name.into(), t));
@@ -100,6 +125,14 @@ impl TensorSet {
         Ok(())
     }
 
+    /// Deferred: the specs whose names start with `prefix`, in order (the rest stay).
+    pub fn take_specs_prefixed(&mut self, prefix: &str) -> Vec<stream::Spec> {
+        let Some(specs) = self.specs.as_mut() else { return Vec::new() };
+        let (mine, rest): (Vec<_>, Vec<_>) = std::mem::take(specs).into_iter().partition(|s| s.name.starts_with(prefix));
+        *specs = rest;
+        mine
+    }
+
     pub fn take_prefixed(&mut self, prefix: &str) -> HashMap<String, Tensor> {
         let (mine, rest): (Vec<_>, Vec<_>) = std::mem::take(&mut self.tensors).into_iter().partition(|(k, _)| k.starts_with(prefix));
         self.tensors = rest;
@@ -124,10 +157,7 @@ pub fn write_sharded(dir: &Path, shards: Vec<HashMap<String, Tensor>>) -> Result
 /// `</s>`, the 256 byte tokens, `▁` and printable ASCII, so any instruction tokenizes.
 /// Returns the vocabulary size.
 pub fn write_llama_tokenizer(dir: &Path) -> Result<usize> {
-    let mut vocab: Vec<String> = vec!["<unk>".into(), "<s>".into(), "</s>".into()];
-    vocab.extend((0..=255u8).map(|b| format!("<0x{b:02X}>")));
-    vocab.push("\u{2581}".into());
-    vocab.extend((0x21u8..0x7f).map(|c| (c as char).to_string()));
+    let vocab = llama_tokenizer_vocab();
     let vmap: serde_json::Map<String, Value> = vocab.iter().enumerate().map(|(i, t)| (t.clone(), json!(i))).collect();
     let special =
         |id: usize, s: &str| json!({"id": id, "content": s, "single_word": false, "lstrip": false, "rstrip": false, "normalized": false, "special": true});
@@ -158,6 +188,15 @@ pub fn write_llama_tokenizer(dir: &Path) -> Result<usize> {
     write_json(&dir.join("tokenizer_config.json"), &cfg)?;
     write_json(&dir.join("special_tokens_map.json"), &json!({"bos_token": "<s>", "eos_token": "</s>", "unk_token": "<unk>", "pad_token": "<PAD>"}))?;
     Ok(vocab.len())
+}
+
+/// The tokens of [`write_llama_tokenizer`]'s vocabulary, in id order.
+pub(crate) fn llama_tokenizer_vocab() -> Vec<String> {
+    let mut vocab: Vec<String> = vec!["<unk>".into(), "<s>".into(), "</s>".into()];
+    vocab.extend((0..=255u8).map(|b| format!("<0x{b:02X}>")));
+    vocab.push("\u{2581}".into());
+    vocab.extend((0x21u8..0x7f).map(|c| (c as char).to_string()));
+    vocab
 }
 
 pub fn create_dir(dir: &Path) -> Result<()> {

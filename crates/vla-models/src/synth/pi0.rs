@@ -40,6 +40,7 @@ fn sizes(size: Size) -> Result<Sizes> {
         // the prefix (816 tokens) and the 10 expert steps both cost enough to time on a CPU.
         Size::Bench => Sizes { vit: [384, 1536, 4, 6], vlm: [1024, 4, 4096, 8, 1, 128], expert: [512, 4, 2048, 8, 1, 128], vocab: 32_768 },
         Size::Width7b => return Err(super::width_7b_unsupported()),
+        Size::Full7b => return Err(super::full_7b_unsupported()),
     })
 }
 

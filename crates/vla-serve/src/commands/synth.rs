@@ -1,4 +1,4 @@
-//! `vla-serve synth FAMILY --size tiny|bench --out DIR`.
+//! `vla-serve synth FAMILY --size tiny|bench|7b-width|7b --out DIR`.
 
 use std::path::PathBuf;
 
@@ -24,6 +24,9 @@ pub enum Family {
 #[derive(Args)]
 pub struct SynthArgs {
     family: Family,
+    /// `tiny`, `bench`, `7b-width` (Llama-2-7B's layer width on 2 layers; llama, openvla-oft,
+    /// cogact) or `7b` (every layer at the real shapes, ~15 GB in bf16, written one tensor at
+    /// a time; openvla-oft).
     #[arg(long, default_value = "tiny")]
     size: String,
     #[arg(long)]
@@ -37,6 +40,7 @@ pub struct SynthArgs {
 
 pub fn run(a: SynthArgs) -> anyhow::Result<()> {
     let size: Size = a.size.parse()?;
+    let t0 = std::time::Instant::now();
     match a.family {
         Family::OpenvlaOft => synth::openvla_oft::synth(&a.out, size, a.seed, a.dtype.dtype())?,
         Family::Cogact => synth::cogact::synth(&a.out, size, a.seed, a.dtype.dtype())?,
@@ -44,6 +48,6 @@ pub fn run(a: SynthArgs) -> anyhow::Result<()> {
         Family::Pi0 => synth::pi0::synth(&a.out, size, a.seed, a.dtype.dtype())?,
         Family::Llama => synth::llama::synth(&a.out, size, a.seed, a.dtype.dtype())?,
     }
-    tracing::info!(out = %a.out.display(), "synthesized checkpoint (random weights: its actions are meaningless)");
+    tracing::info!(out = %a.out.display(), seconds = t0.elapsed().as_secs_f64(), "synthesized checkpoint (random weights: its actions are meaningless)");
     Ok(())
 }
