@@ -402,6 +402,14 @@ impl Robot {
     }
 }
 
+/// The OFT robot's observation at control step `t`: no trace, a proprio that moves with `t`.
+fn oft_frame(t: usize) -> pb::Observation {
+    let mut o = observation(t as u64);
+    o.trace = false;
+    o.proprio = proprio((t as f32 * 0.37).sin() * 0.3);
+    o
+}
+
 /// OpenVLA-OFT (the demo, horizon 8): a delay of 30 % of the horizon (3 steps at 20 Hz =
 /// 150 ms), a new chunk every 4 steps; cross-fade against plain switching.
 #[tokio::test]
@@ -411,9 +419,7 @@ async fn a_simulated_robot_switches_more_smoothly_with_a_cross_fade() {
         let (delay, every, chunks) = (3usize, 4usize, 12usize);
         let frame = |join: bool| {
             move |t: usize| {
-                let mut o = observation(t as u64);
-                o.trace = false;
-                o.proprio = proprio((t as f32 * 0.37).sin() * 0.3);
+                let mut o = oft_frame(t);
                 if join {
                     o.delay_steps = Some(delay as u32);
                     o.crossfade = Some(pb::CrossfadeOverrides { schedule: pb::Schedule::Linear as i32, execution_horizon: None });
@@ -463,9 +469,7 @@ async fn a_simulated_robot_against_real_server_latency() {
         let (every, chunks) = (3usize, 10usize);
         let frame = |schedule: pb::Schedule| {
             move |t: usize| {
-                let mut o = observation(t as u64);
-                o.trace = false;
-                o.proprio = proprio((t as f32 * 0.37).sin() * 0.3);
+                let mut o = oft_frame(t);
                 o.control_hz = Some(hz);
                 o.crossfade = Some(pb::CrossfadeOverrides { schedule: schedule as i32, execution_horizon: None });
                 o
