@@ -7,6 +7,8 @@ use rayon::prelude::*;
 use crate::host::with_host_f32;
 use crate::Result;
 
+mod device;
+
 /// Normalized top-`k` entropy of one logit row, in `[0, 1]`.
 ///
 /// `K = min(k, len)`; the entropy of `softmax(top-K)` is divided by `ln K`. NaN logits count
@@ -146,6 +148,33 @@ fn entropy_of(values: &[f32]) -> f32 {
 
 /// Mean Action Entropy of one sample from its action-position logits `[N_a, V]`.
 pub fn action_entropy(logits: &Tensor, top_k: usize) -> Result<f32> {
+    let (n, _) = logits.dims2()?;
+    Ok(action_entropies(logits, &[(0, n, top_k)])?[0])
+}
+
+/// Mean Action Entropy of each sample whose action rows are `logits[start..start + n]`, with
+/// its `top_k`, for `(start, n, top_k)` in `spans`. CPU logits are read in place; logits on a
+/// GPU stay there, and one float per sample comes back, in a single copy.
+pub fn action_entropies(logits: &Tensor, spans: &[(usize, usize, usize)]) -> Result<Vec<f32>> {
+    if logits.device().is_cpu() || spans.iter().any(|s| s.2 > device::MAX_K) {
+        return spans.iter().map(|&(start, n, k)| on_host(&logits.narrow(0, start, n)?, k)).collect();
+    }
+    on_device(logits, spans)
+}
+
+/// [`action_entropies`] in tensor ops on the logits' device (any device: tested on the CPU).
+fn on_device(logits: &Tensor, spans: &[(usize, usize, usize)]) -> Result<Vec<f32>> {
+    let means = spans
+        .iter()
+        .map(|&(start, n, k)| match n {
+            0 => Ok(Tensor::zeros(1, candle_core::DType::F32, logits.device())?),
+            _ => Ok((device::row_entropies(&logits.narrow(0, start, n)?, k)?.sum_keepdim(0)? / n as f64)?.clamp(0f32, 1f32)?),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::cat(&means, 0)?.to_vec1::<f32>()?)
+}
+
+fn on_host(logits: &Tensor, top_k: usize) -> Result<f32> {
     let (n, v) = logits.dims2()?;
     if n == 0 || v == 0 {
         return Ok(0.0);
@@ -246,6 +275,63 @@ mod tests {
         let t = Tensor::from_vec(rows, (2, 8), &Device::Cpu)?;
         let h = action_entropy(&t, 256)?;
         assert!((h - 0.5).abs() < 1e-6, "{h}");
+        Ok(())
+    }
+
+    /// The device path (tensor ops, run here on the CPU) against the host path, row by row
+    /// and per sample, on the rows of `top_k_equals_a_full_sort`'s kinds: spread, ties, a top
+    /// block, NaN / ±inf, a -inf tail, NaN in every block, all -inf, and vocab sizes that are
+    /// not a multiple of the device path's sort chunk.
+    #[test]
+    fn the_device_path_matches_the_host_path() -> Result<()> {
+        let mut state = 777u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for (case, v) in [300usize, 1000, 1024, 4099, 32064, 5].into_iter().enumerate() {
+            let rows: Vec<Vec<f32>> = (0..8)
+                .map(|r| {
+                    let mut row: Vec<f32> = (0..v).map(|_| next() * 8.0 - 4.0).collect();
+                    match r {
+                        1 => row.iter_mut().for_each(|x| *x = x.round()),
+                        2 => row.iter_mut().take(200.min(v)).for_each(|x| *x += 30.0),
+                        3 => {
+                            row[0] = f32::NAN;
+                            row[v / 2] = f32::INFINITY;
+                            row[v - 1] = f32::NEG_INFINITY;
+                        }
+                        4 => row.iter_mut().skip(v / 3).for_each(|x| *x = f32::NEG_INFINITY),
+                        5 => row.iter_mut().step_by(3).for_each(|x| *x = f32::NAN),
+                        6 => row.iter_mut().for_each(|x| *x = f32::NEG_INFINITY),
+                        _ => {}
+                    }
+                    row
+                })
+                .collect();
+            let t = Tensor::from_vec(rows.concat(), (8, v), &Device::Cpu)?;
+            for k in [1, 2, 16, 256, 512] {
+                let got = device::row_entropies(&t, k)?.to_vec1::<f32>()?;
+                for (r, row) in rows.iter().enumerate() {
+                    let want = normalized_topk_entropy(row, k);
+                    assert!((got[r] - want).abs() <= 2e-6, "case {case}, v {v}, k {k}, row {r}: {} vs {want}", got[r]);
+                }
+                let spans = [(0, 3, k), (3, 0, k), (3, 5, 256), (7, 1, k)];
+                let (dev, host) = (on_device(&t, &spans)?, action_entropies(&t, &spans)?);
+                assert!(dev.iter().zip(&host).all(|(a, b)| (a - b).abs() <= 2e-6), "case {case}, k {k}: {dev:?} vs {host:?}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn action_entropies_by_hand() -> Result<()> {
+        // Sample 0: a uniform row and a one-hot row → 0.5; sample 1: two equal peaks over K = 4 → ln 2 / ln 4 = 0.5.
+        let rows = [[0.0f32; 4], [1e4, 0.0, 0.0, 0.0], [50.0, 50.0, -50.0, -50.0]];
+        let t = Tensor::from_vec(rows.concat(), (3, 4), &Device::Cpu)?;
+        for got in [action_entropies(&t, &[(0, 2, 256), (2, 1, 4)])?, on_device(&t, &[(0, 2, 256), (2, 1, 4)])?] {
+            assert!((got[0] - 0.5).abs() < 1e-6 && (got[1] - 0.5).abs() < 1e-6, "{got:?}");
+        }
         Ok(())
     }
 }

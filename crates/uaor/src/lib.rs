@@ -14,7 +14,7 @@ pub mod rng;
 pub mod summary;
 
 pub use controller::{Controller, LayerTrace, SampleRequest, Trace};
-pub use entropy::{action_entropy, normalized_topk_entropy};
+pub use entropy::{action_entropies, action_entropy, normalized_topk_entropy};
 pub use inject::{build_memory, reinject, Memory};
 pub use params::{Extractor, Location, MemoryParts, Params, Phi, Site, Trigger};
 pub use rng::SplitMix64;

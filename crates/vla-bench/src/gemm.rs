@@ -1,8 +1,13 @@
 //! `vla-bench gemm`: GEMM throughput (`x [M, K] · wᵀ`, a Linear) of candle's kernel, the
 //! opt-in system BLAS (plain, and with the weight packed once as the LM head is), our LM-head
-//! panels (`nn::panels`) and (with
-//! `--torch`) PyTorch, at a large probe shape that measures the
-//! cores' usable peak and at the shapes the policies run.
+//! panels (`nn::panels`), the candidate sources of `candidates` (oneDNN from
+//! `VLA_BENCH_ONEDNN`, tract-linalg with `--features tract`) and (with `--torch`) PyTorch, at a
+//! large probe shape that measures the cores' usable peak and at the shapes the policies run.
+
+mod candidates;
+mod onednn;
+#[cfg(feature = "tract")]
+mod tract;
 
 use std::time::Instant;
 
@@ -84,6 +89,12 @@ impl Probe {
     }
 }
 
+/// The probe's median GFLOP/s over 5 calls (after 1) in the bench's dtype, and the device's
+/// read bandwidth: the two rates UaOR's bound divides by.
+pub(crate) fn rates(device: &Device, dtype: candle_core::DType) -> anyhow::Result<(f64, f64)> {
+    Ok((Probe::new(device, dtype)?.median(1, 5)?, bandwidth_gbs(device)?))
+}
+
 /// The probe's median GFLOP/s over 10 calls (after 2).
 pub(crate) fn probe_gflops(device: &Device) -> anyhow::Result<f64> {
     Probe::new(device, candle_core::DType::F32)?.median(2, 10)
@@ -135,13 +146,14 @@ pub(crate) fn cpu_model() -> String {
 
 /// One line with each available tier's probe (GFLOP/s, all cores): the peaks the rows'
 /// fractions divide by.
-fn peak_row() -> Vec<(Tier, f64)> {
+fn peak_row(cands: &candidates::Candidates) -> Vec<(Tier, f64)> {
     let peaks: Vec<(Tier, f64)> = Tier::ALL.into_iter().filter_map(|t| crate::peak::probe(t).map(|g| (t, g))).collect();
     for t in Tier::ALL.into_iter().filter(|t| !t.available()) {
         println!("notice: this CPU has no {} tier: not probed, not timed", t.name());
     }
     let tiers: serde_json::Map<String, serde_json::Value> = peaks.iter().map(|(t, g)| (t.name().to_string(), json!(g))).collect();
-    println!("{}", json!({"config": "peak", "cpu": cpu_model(), "chosen_tier": Tier::chosen().name(), "probe_gflops": tiers}));
+    let (chosen, sources) = (Tier::chosen().name(), cands.versions());
+    println!("{}", json!({"config": "peak", "cpu": cpu_model(), "chosen_tier": chosen, "probe_gflops": tiers, "candidates": sources}));
     peaks
 }
 
@@ -167,7 +179,13 @@ fn bf16_tiers(a: &BenchArgs, x: &Tensor, w: &Tensor, peaks: &[(Tier, f64)]) -> a
 pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let torch = if a.torch { torch_baseline("bench_gemm_torch.py", std::path::Path::new("-"), a, &[])? } else { Vec::new() };
     let (dtype, device) = (a.dtype.dtype(), a.device()?);
-    let peaks = if device.is_cpu() { peak_row() } else { Vec::new() };
+    let cands = match device.is_cpu() {
+        true => candidates::Candidates::load(a.threads),
+        false => candidates::Candidates { onednn: Err("a CPU source; not timed on a GPU".into()), tract: Err("a CPU source; not timed on a GPU".into()) },
+    };
+    cands.notices(dtype == candle_core::DType::BF16);
+    let peaks = if device.is_cpu() { peak_row(&cands) } else { Vec::new() };
+    let cand_peak = candidate_peak(dtype, &peaks);
     let blas =
         vla_models::nn::blas::get().filter(|b| device.is_cpu() && (dtype == candle_core::DType::F32 || (dtype == candle_core::DType::BF16 && b.has_bf16())));
     for (m, k, n) in SHAPES {
@@ -204,9 +222,8 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         };
         let name = format!("{m}x{k}x{n}");
         let t = torch.iter().find(|r| r["config"] == name.as_str());
-        println!(
-            "{}",
-            json!({
+        let extra = candidate_fields(a, &cands, &x, &w, (m, k, n), cand_peak)?;
+        let mut row = json!({
                 "config": name, "dtype": format!("{:?}", a.dtype).to_lowercase(), "device": a.device, "threads": a.threads, "iters": a.iters,
                 "gflop": gflops(m, k, n, 1.0), "candle_s": candle_s, "candle_gflops": gflops(m, k, n, candle_s),
                 "blas_s": blas_s, "blas_gflops": blas_s.map(|s| gflops(m, k, n, s)),
@@ -215,10 +232,53 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
                 "panels_pack_s": pack_s, "panels_pack_gbs": pack_s.map(|s| ((n * k * 4) as f64 / s / 1e8).round() / 10.0),
                 "bf16_tiers": ours_bf16,
                 "torch_s": t.and_then(|r| r["median_s"].as_f64()), "torch_gflops": t.and_then(|r| r["gflops"].as_f64()),
-            })
-        );
+        });
+        if let Some(o) = row.as_object_mut() {
+            o.extend(extra);
+        }
+        println!("{row}");
     }
     attention_row(a, &device)
+}
+
+/// The probe the candidates' rates divide by: for f32 the widest f32 FMA tier this CPU has,
+/// for bf16 the tier our bf16 kernels run on (its name, GFLOP/s).
+fn candidate_peak(dtype: candle_core::DType, peaks: &[(Tier, f64)]) -> Option<(Tier, f64)> {
+    let tiers = match dtype {
+        candle_core::DType::BF16 => vec![Tier::chosen()],
+        _ => vec![Tier::Avx512, Tier::Avx2],
+    };
+    tiers.into_iter().find_map(|t| peaks.iter().find(|(p, _)| *p == t).copied())
+}
+
+/// The candidates' fields of one row (`onednn_*`, `tract_*`), each checked against candle's
+/// f32 product of the same values first; all null where none is available.
+fn candidate_fields(
+    a: &BenchArgs,
+    cands: &candidates::Candidates,
+    x: &Tensor,
+    w: &Tensor,
+    s: candidates::Shape,
+    peak: Option<(Tier, f64)>,
+) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+    let mut out: serde_json::Map<String, serde_json::Value> =
+        [("onednn_gflops".to_string(), json!(null)), ("tract_gflops".to_string(), json!(null))].into_iter().collect();
+    let bf16 = match a.dtype.dtype() {
+        candle_core::DType::F32 => false,
+        candle_core::DType::BF16 => true,
+        // f16: neither candidate is timed in it.
+        _ => return Ok(out),
+    };
+    if !cands.any(bf16) {
+        return Ok(out);
+    }
+    let (x, w) = (x.to_dtype(candle_core::DType::F32)?, w.to_dtype(candle_core::DType::F32)?);
+    let want = x.matmul(&w.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+    let (xv, wv) = (x.flatten_all()?.to_vec1::<f32>()?, w.flatten_all()?.to_vec1::<f32>()?);
+    out.insert("candidates_peak_tier".into(), json!(peak.map(|p| p.0.name())));
+    let ops = candidates::Operands { x: &xv, w: &wv, want: &want, s, bf16 };
+    out.extend(cands.row(a, &ops, peak.map(|p| p.1))?);
+    Ok(out)
 }
 
 /// `nn::attention`'s signature: `(q, k, v, scale, mask, f32_softmax)`.

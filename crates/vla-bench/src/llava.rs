@@ -10,7 +10,8 @@ use vla_models::policies::llava_vla::{LlavaOptions, LlavaVla};
 use vla_models::policies::{Observation, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::{apply_lens_dtype, default_checkpoint, median, noise_images, report, BenchArgs};
+use crate::counters::{bound_fields, Snapshot};
+use crate::{apply_lens_dtype, default_checkpoint, median, merge, noise_images, report, BenchArgs};
 
 const TOKENS: usize = 35;
 
@@ -26,17 +27,23 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let obs = Observation { images: noise_images(7, &[200, 84])?, proprio: Some(robot_obs), instruction: "open the drawer".into() };
     let cfg = policy.decoder().config();
     let shape = json!({"layers": cfg.num_hidden_layers, "hidden": cfg.hidden_size, "vocab": cfg.vocab_size, "tokens": TOKENS});
-    let mut base = None;
+    let (mut base, mut off_flops) = (None, 0);
+    let rates = crate::gemm::rates(&a.device()?, a.dtype.dtype())?;
     for (name, params) in a.configs() {
-        let trace = params.is_some();
+        let (trace, off) = (params.is_some(), params.is_none());
         let opts = PredictOptions { uaor: params, trace, ..PredictOptions::default() };
         let (mut prefill, mut full, mut inj) = (Vec::new(), Vec::new(), 0);
+        let (mut counted, mut in_forward) = (Snapshot::default(), Vec::new());
         for i in 0..a.warmup + a.iters {
             let t = Instant::now();
             policy.generate_tokens(&obs, &opts, 1)?;
             let t_prefill = t.elapsed().as_secs_f64();
-            let t = Instant::now();
+            let (t, s0) = (Instant::now(), Snapshot::now());
             let g = policy.generate_tokens(&obs, &opts, TOKENS)?;
+            counted = Snapshot::since(s0);
+            if i >= a.warmup {
+                in_forward.push(counted.uaor_s);
+            }
             if i >= a.warmup {
                 prefill.push(t_prefill);
                 full.push(t.elapsed().as_secs_f64());
@@ -49,6 +56,12 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         let mut extra = shape.clone();
         extra["prefill_s"] = json!(round(p));
         extra["per_token_s"] = json!(round((f - p) / (TOKENS - 1) as f64));
+        if off {
+            off_flops = counted.matmul_flops;
+        } else {
+            // Per generated token: each one runs its own lens per layer over one row.
+            merge(&mut extra, bound_fields(&counted, median(in_forward), off_flops, rates, TOKENS));
+        }
         report(a, name, f, base_s, inj, &[], extra);
     }
     Ok(())

@@ -305,6 +305,13 @@ fn run(a: BenchArgs) -> anyhow::Result<()> {
     }
 }
 
+/// `more`'s fields added to the object `into`.
+pub(crate) fn merge(into: &mut Value, more: Value) {
+    if let (Some(obj), Value::Object(more)) = (into.as_object_mut(), more) {
+        obj.extend(more);
+    }
+}
+
 /// One result line: our median beside the torch one for the same configuration.
 pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: usize, torch: &[Value], extra: Value) {
     let round = |v: f64, p: f64| (v * p).round() / p;
@@ -316,9 +323,7 @@ pub(crate) fn report(a: &BenchArgs, name: &str, med: f64, base: f64, injected: u
         "injected_layers": injected, "median_s": round(med, 1e4), "overhead_vs_off": round(med / base - 1.0, 1e4),
         "torch_median_s": pt, "ratio_to_torch": pt.map(|p| round(med / p, 1e3)),
     });
-    if let (Some(obj), Value::Object(more)) = (rec.as_object_mut(), extra) {
-        obj.extend(more);
-    }
+    merge(&mut rec, extra);
     println!("{rec}");
 }
 

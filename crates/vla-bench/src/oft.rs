@@ -10,6 +10,7 @@ use vla_models::policies::openvla_oft::{OftOptions, OpenVlaOft};
 use vla_models::policies::{Observation, Policy, PolicyTrace, PredictOptions};
 use vla_models::synth::{self, Size};
 
+use crate::counters::Snapshot;
 use crate::{apply_lens_dtype, default_checkpoint, median, noise_images, report, with_flops, BenchArgs, TorchLockstep};
 
 fn observation() -> anyhow::Result<Observation> {
@@ -27,34 +28,15 @@ fn injected(pred: &vla_models::policies::Prediction) -> usize {
     }
 }
 
-/// The lens' weight bytes for `flops` of UaOR work: each lens call is 2·rows·V·d FLOPs over
-/// V·d weights of `elem` bytes (the served dtype's). The reinjection's FLOPs (counted too)
-/// inflate this by their share; on a CPU the FLOP term binds anyway.
-fn lens_bytes(flops: u64, elem: f64) -> f64 {
-    const ACTION_ROWS: f64 = 56.0;
-    flops as f64 / (2.0 * ACTION_ROWS) * elem
-}
-
-/// Seconds UaOR's `flops` take at least: at `probe` GFLOP/s, or its lens bytes at `bandwidth`
-/// GB/s, whichever is slower.
-fn lens_bound(flops: u64, probe: f64, bandwidth: f64, elem: f64) -> f64 {
-    (flops as f64 / (probe * 1e9)).max(lens_bytes(flops, elem) / (bandwidth * 1e9))
-}
-
 /// The `entropy` line's overhead (the median of per-round differences to `off`) against its
-/// cost bound (issue 9): the lean lens' extra matmuls (56 action rows through the LM head per
-/// measured layer, plus the reinjection) at the probe's GFLOP/s, or the LM head's bytes once
-/// per lens at the measured bandwidth, whichever is slower; and against PyTorch's
+/// cost bound (issue 9, [`crate::counters::Snapshot::uaor_bound_s`]), and against PyTorch's
 /// every-position lens (the author's patch), when the reference ran.
 fn with_lens_bound(
     mut extra: serde_json::Value,
     overhead_s: f64,
-    extra_flops: u64,
-    (probe, bandwidth, elem): (f64, f64, f64),
+    (bytes, bound, bandwidth): (f64, f64, f64),
     torch: &[serde_json::Value],
 ) -> serde_json::Value {
-    let bytes = lens_bytes(extra_flops, elem);
-    let bound = lens_bound(extra_flops, probe, bandwidth, elem);
     let t = |c: &str| torch.iter().find(|r| r["config"] == c).and_then(|r| r["median_s"].as_f64());
     let full = t("entropy_full_lens").zip(t("off")).map(|(f, o)| f - o);
     let r = |v: f64| (v * 1e4).round() / 1e4;
@@ -124,7 +106,6 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     }
     // After the cold start, so its buffers do not raise the peak RSS above.
     let probe = crate::gemm::Probe::new(&a.device()?, a.dtype.dtype())?;
-    let elem = a.dtype.dtype().size_in_bytes() as f64;
     let bandwidth = crate::gemm::bandwidth_gbs(&a.device()?)?;
     let layers = policy.info().num_layers;
     // Interleaved rounds (probe, off, entropy, all, probe, ...), so that a drift of this VM's
@@ -133,18 +114,18 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         a.configs().into_iter().map(|(name, params)| (name, PredictOptions { trace: params.is_some(), uaor: params, ..PredictOptions::default() })).collect();
     let mut times = vec![Vec::new(); configs.len()];
     let mut in_forward = vec![Vec::new(); configs.len()];
-    let (mut inj, mut flops, mut rates) = (vec![0; configs.len()], vec![0; configs.len()], Vec::new());
+    let (mut inj, mut counted, mut rates) = (vec![0; configs.len()], vec![Snapshot::default(); configs.len()], Vec::new());
     let mut torch_times = Vec::new();
     for round in 0..a.warmup + a.iters {
         let rate = probe.once()?;
         for (c, (_, opts)) in configs.iter().enumerate() {
-            let (t, f0, u0) = (Instant::now(), crate::counters::matmul_flops(), crate::counters::uaor_seconds());
+            let (t, s0) = (Instant::now(), Snapshot::now());
             let pred = policy.predict(&[(obs.clone(), opts.clone())])?;
+            counted[c] = Snapshot::since(s0);
             if round >= a.warmup {
                 times[c].push(t.elapsed().as_secs_f64());
-                in_forward[c].push(crate::counters::uaor_seconds() - u0);
+                in_forward[c].push(counted[c].uaor_s);
             }
-            flops[c] = crate::counters::matmul_flops() - f0;
             inj[c] = pred.first().map(injected).unwrap_or(0);
         }
         if round >= a.warmup {
@@ -171,12 +152,12 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let paired_ratios: Vec<_> = configs.iter().enumerate().map(|(c, (name, _))| paired_ratio(c, name)).collect();
     // UaOR's time in the forward over its bound at the same round's probe, then the median.
     let in_forward_paired = index("entropy").map(|c| {
-        let extra = flops[c].saturating_sub(flops[0]);
-        let r: Vec<f64> = in_forward[c].iter().zip(&rates).map(|(u, &rate)| u / lens_bound(extra, rate, bandwidth, elem)).collect();
+        let extra = counted[c].matmul_flops.saturating_sub(counted[0].matmul_flops);
+        let r: Vec<f64> = in_forward[c].iter().zip(&rates).map(|(u, &rate)| u / counted[c].uaor_bound_s(extra, rate, bandwidth)).collect();
         (median(r) * 1e4).round() / 1e4
     });
     let rows: Vec<_> =
-        configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], flops[c], median(in_forward[c].clone()))).collect();
+        configs.iter().zip(times).enumerate().map(|(c, ((name, _), t))| (*name, median(t), inj[c], counted[c], median(in_forward[c].clone()))).collect();
     drop(policy);
     let torch = match torch_rounds {
         Some(t) => before.into_iter().chain(t.finish()?).collect(),
@@ -193,11 +174,12 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         o.insert("sides".into(), json!(if sequential { "sequential" } else { "lockstep" }));
     }
     report(a, "cold_start", cold, cold, 0, &torch, cold_extra);
-    let (base_s, base_flops) = rows.first().map_or((0.0, 0), |r| (r.1, r.3));
-    for ((name, med, inj, flops, uaor_s), paired_ratio) in rows.into_iter().zip(paired_ratios) {
-        let mut extra = with_flops(json!({"layers": layers, "ratio_to_torch_paired": paired_ratio}), flops, med, probe);
+    let (base_s, base_flops) = rows.first().map_or((0.0, 0), |r| (r.1, r.3.matmul_flops));
+    for ((name, med, inj, counted, uaor_s), paired_ratio) in rows.into_iter().zip(paired_ratios) {
+        let mut extra = with_flops(json!({"layers": layers, "ratio_to_torch_paired": paired_ratio}), counted.matmul_flops, med, probe);
         if name == "entropy" {
-            extra = with_lens_bound(extra, paired.unwrap_or(med - base_s), flops.saturating_sub(base_flops), (probe, bandwidth, elem), &torch);
+            let bound = counted.uaor_bound_s(counted.matmul_flops.saturating_sub(base_flops), probe, bandwidth);
+            extra = with_lens_bound(extra, paired.unwrap_or(med - base_s), (counted.lens_bytes as f64, bound, bandwidth), &torch);
             if let Some(o) = extra.as_object_mut() {
                 let r = |v: f64| (v * 1e4).round() / 1e4;
                 o.insert("overhead_of_medians_s".into(), json!(r(med - base_s)));

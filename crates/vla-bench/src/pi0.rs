@@ -10,7 +10,8 @@ use vla_models::policies::pi0::{Pi0, Pi0Options};
 use vla_models::policies::{Observation, Policy, PredictOptions};
 use vla_models::synth::{self, Size};
 
-use crate::{default_checkpoint, median, noise_images, report, torch_baseline, BenchArgs};
+use crate::counters::{bound_fields, Snapshot};
+use crate::{default_checkpoint, median, merge, noise_images, report, torch_baseline, BenchArgs};
 
 const STEPS: usize = 10;
 
@@ -36,16 +37,22 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
     let policy = Pi0::load(&dir, Pi0Options { dtype: a.dtype.dtype(), device: a.device()?, ..Pi0Options::default() })?;
     let load_s = t0.elapsed().as_secs_f64();
     let noise = Some(vla_models::rng::Rng::new(0).normal(policy.info().horizon * 32, 0.0, 1.0));
-    let mut base = None;
+    let (mut base, mut off_flops) = (None, 0);
+    let rates = crate::gemm::rates(&a.device()?, a.dtype.dtype())?;
     for (name, params) in a.configs() {
+        let off = params.is_none();
         let opts = PredictOptions { uaor: params, trace: true, noise: noise.clone(), steps: Some(STEPS), ..PredictOptions::default() };
         let batch = [(obs.clone(), opts)];
         let (mut prefix, mut expert, mut total) = (Vec::new(), Vec::new(), Vec::new());
-        let mut injected = 0;
+        let (mut injected, mut counted, mut in_forward) = (0, Snapshot::default(), Vec::new());
         for i in 0..a.warmup + a.iters {
-            let t = Instant::now();
+            let (t, s0) = (Instant::now(), Snapshot::now());
             let pre = policy.prefix(&batch)?;
             let t_prefix = t.elapsed().as_secs_f64();
+            counted = Snapshot::since(s0);
+            if i >= a.warmup {
+                in_forward.push(counted.uaor_s);
+            }
             let x = policy.sample_actions(&pre, &batch)?;
             policy.unnormalize(&x.get(0)?)?;
             let t_total = t.elapsed().as_secs_f64();
@@ -59,21 +66,20 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<()> {
         let (p, s, med) = (median(prefix), median(expert), median(total));
         let base_s = *base.get_or_insert(med);
         let pt = torch.iter().find(|r| r["config"] == name);
+        if off {
+            off_flops = counted.matmul_flops;
+        }
         let ratio = |ours: f64, key: &str| pt.and_then(|r| r[key].as_f64()).map(|v| (ours / v * 1e3).round() / 1e3);
-        report(
-            a,
-            name,
-            med,
-            base_s,
-            injected,
-            &torch,
-            json!({
+        let mut extra = json!({
                 "prefix_s": (p * 1e4).round() / 1e4, "step_s": (s * 1e5).round() / 1e5, "steps": STEPS, "load_s": (load_s * 100.0).round() / 100.0,
                 "torch_prefix_s": pt.map(|r| r["prefix_s"].clone()), "torch_step_s": pt.map(|r| r["step_s"].clone()),
                 "prefix_ratio_to_torch": ratio(p, "prefix_s"), "step_ratio_to_torch": ratio(s, "step_s"),
                 "layers": policy.info().num_layers,
-            }),
-        );
+        });
+        if !off {
+            merge(&mut extra, bound_fields(&counted, median(in_forward), off_flops, rates, 1));
+        }
+        report(a, name, med, base_s, injected, &torch, extra);
     }
     Ok(())
 }

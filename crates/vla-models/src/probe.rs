@@ -13,6 +13,9 @@ pub trait Probe: Send + Sync {
     /// Wall time of one outermost stretch of UaOR's own work in a decoder forward (the logit
     /// lens with its entropies, or a reinjection).
     fn uaor(&self, elapsed: Duration);
+    /// One logit-lens projection: the head's weight bytes it reads and its FLOPs, the two
+    /// terms of UaOR's cost bound.
+    fn lens(&self, _weight_bytes: u64, _flops: u64) {}
 }
 
 static PROBE: OnceLock<&'static dyn Probe> = OnceLock::new();
@@ -25,6 +28,12 @@ pub fn install(probe: &'static dyn Probe) -> bool {
 pub(crate) fn count_matmul(m: usize, n: usize, k: usize) {
     if let Some(p) = PROBE.get() {
         p.matmul(2 * (m * n * k) as u64);
+    }
+}
+
+pub(crate) fn count_lens(rows: usize, vocab: usize, hidden: usize, elem_bytes: usize) {
+    if let Some(p) = PROBE.get() {
+        p.lens((vocab * hidden * elem_bytes) as u64, 2 * (rows * vocab * hidden) as u64);
     }
 }
 

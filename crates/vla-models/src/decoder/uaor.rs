@@ -93,6 +93,10 @@ impl Decoder {
 
     /// The lens' logits (f32 when the copy is in use).
     fn lens_logits(&self, normed: &Tensor) -> Result<Tensor> {
+        if let Some(head) = self.lens_head.as_ref().or(self.lm_head.as_ref()) {
+            let (v, d) = (self.cfg.vocab_size, self.cfg.hidden_size);
+            crate::probe::count_lens(normed.elem_count() / d.max(1), v, d, head.dtype().size_in_bytes());
+        }
         match &self.lens_head {
             Some(h) => Ok(h.forward(&normed.to_dtype(h.input_dtype(normed.dtype()))?)?.to_dtype(DType::F32)?),
             None => self.logits(normed),
@@ -147,14 +151,10 @@ impl Decoder {
             return Ok(spans.iter().map(|_| None).collect());
         }
         let logits = self.lens_logits(&self.norm.forward(&Tensor::cat(&picked, 0)?)?)?;
-        spans
-            .iter()
-            .enumerate()
-            .map(|(b, span)| {
-                let Some((start, n)) = *span else { return Ok(None) };
-                let k = u.controller.top_k(b);
-                Ok(Some(uaor::action_entropy(&logits.narrow(0, start, n)?, k)?))
-            })
-            .collect()
+        // One call for the batch: on a GPU the logits stay there and one float per sample
+        // comes back.
+        let wanted: Vec<(usize, usize, usize)> = spans.iter().enumerate().filter_map(|(b, s)| s.map(|(start, n)| (start, n, u.controller.top_k(b)))).collect();
+        let mut entropies = uaor::action_entropies(&logits, &wanted)?.into_iter();
+        Ok(spans.iter().map(|s| s.and_then(|_| entropies.next())).collect())
     }
 }

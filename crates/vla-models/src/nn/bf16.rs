@@ -51,11 +51,21 @@ fn widen(b: u16) -> f32 {
 }
 
 /// A CPU tensor's values as bf16 bits (f32 rounded, bf16 as stored).
-fn bf16_bits(t: &Tensor) -> candle_core::Result<Vec<u16>> {
-    let t = t.flatten_all()?;
+/// `f` on `t`'s row-major bf16 bits: a contiguous CPU bf16 tensor's read in place (a 7B
+/// checkpoint's tensors are packed without a second whole copy of each), an f32 one rounded.
+fn with_bf16_bits<R>(t: &Tensor, f: impl FnOnce(&[u16]) -> R) -> candle_core::Result<R> {
+    let t = t.contiguous()?;
     match t.dtype() {
-        DType::BF16 => Ok(t.to_vec1::<half::bf16>()?.into_iter().map(|v| v.to_bits()).collect()),
-        DType::F32 => super::with_cpu_f32(&t, |v| v.par_iter().map(|x| round_bf16(*x)).collect()),
+        DType::BF16 => {
+            let (storage, layout) = t.storage_and_layout();
+            match &*storage {
+                candle_core::Storage::Cpu(candle_core::CpuStorage::BF16(data)) => {
+                    Ok(f(half::slice::HalfFloatSliceExt::reinterpret_cast(super::blas::dense(data, layout)?)))
+                }
+                _ => Err(err(format!("a bf16 weight on {:?}", t.device()))),
+            }
+        }
+        DType::F32 => super::with_cpu_f32(&t, |v| f(&v.par_iter().map(|x| round_bf16(*x)).collect::<Vec<u16>>())),
         other => Err(err(format!("a {other:?} weight"))),
     }
 }
@@ -67,8 +77,7 @@ impl Bf16Weight {
             return Err(err(format!("a weight on {:?}", w.device())));
         }
         let (n, k) = w.dims2()?;
-        let src = bf16_bits(w)?;
-        Ok(Self::from_bits(&src, n, k))
+        with_bf16_bits(w, |src| Self::from_bits(src, n, k))
     }
 
     /// Packs `w [n, k]` given as row-major bf16 bits.
