@@ -6,6 +6,7 @@
 
 mod candidates;
 mod onednn;
+mod source;
 #[cfg(feature = "tract")]
 mod tract;
 

@@ -8,7 +8,7 @@ use std::ffi::{c_char, c_int, OsStr};
 use half::bf16;
 use half::slice::HalfFloatSliceExt;
 
-use super::candidates::{Prepared, Shape, Source};
+use super::source::{Prepared, Shape, Source};
 
 /// The environment variable naming the library.
 pub(crate) const ENV: &str = "VLA_BENCH_ONEDNN";

@@ -12,7 +12,7 @@ use tract_data::internal::{DatumType, TensorView, TensorViewMut};
 use tract_linalg::mmm::{AsInputValue, EagerPackedInput, FusedSpec, MMMInputValue, MatMatMul, PanelExtractInput, Query, ScratchSpace};
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
 
-use super::candidates::{Prepared, Shape, Source};
+use super::source::{Prepared, Shape, Source};
 
 /// The crate version this build links (Cargo.toml pins it).
 pub(crate) const VERSION: &str = "0.23.12";
