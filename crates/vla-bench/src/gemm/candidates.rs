@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use serde_json::{json, Map, Value};
 
-pub(crate) use super::source::{Prepared, Shape, Source};
+pub(crate) use super::source::{Shape, Source};
 
 /// Largest relative error (max |Δ| / max |y|) a candidate may show against candle's f32 product:
 /// both accumulate in f32 over the same (bf16-exact, for bf16 rows) values.
